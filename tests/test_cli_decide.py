@@ -94,3 +94,18 @@ def test_a_misspelt_option_shows_the_commands_own_usage_not_the_top_level():
     r = subprocess.run([sys.executable, "-m", "guidelube.cli", "fleet", "status", "--bogus"],
                        capture_output=True, text=True)
     assert "guidelube fleet status: error: unrecognized arguments: --bogus" in r.stderr
+
+
+def test_run_registers_only_its_own_command_but_its_errors_and_help_are_as_before():
+    # `guidelube run ...` builds a parser of the run module only (the controller's start-up)
+    r = guidelube("run", "--confg", "x.toml")
+    assert r.returncode == 2
+    assert "usage: guidelube run" in r.stderr
+    assert "guidelube run: error: the following arguments are required: --config" in r.stderr
+    r = guidelube("run", "--config", "x.toml", "--bogus")
+    assert "guidelube run: error: unrecognized arguments: --bogus" in r.stderr
+    # a top-level option before the command: the whole tree, as before
+    r = guidelube("-h", "run")
+    assert r.returncode == 0
+    for name in ("decide", "config", "fis", "io", "run", "status", "export"):
+        assert f"    {name} " in r.stdout, name

@@ -85,11 +85,16 @@ def _innermost(parser: argparse.ArgumentParser, args: argparse.Namespace) -> arg
 # the top-level commands the edge modules above register (tests/test_packaging.py checks)
 EDGE_COMMANDS = frozenset({"decide", "friction", "config", "fis", "io", "pump", "run", "status",
                            "export"})
+# `guidelube run ...` (the service) registers only the module of `run`: the other commands'
+# modules (and what they import) never load in the controller process.
+RUN_MODULE = "guidelube.commands.run"
 
 
-def build_parser(*, with_tools: bool = True) -> argparse.ArgumentParser:
+def build_parser(*, with_tools: bool = True,
+                 modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
     """The whole command tree; with_tools=False leaves the workstation commands out (the
-    box's own commands need no scan of the installed distributions' entry points)."""
+    box's own commands need no scan of the installed distributions' entry points), and
+    `modules` narrows the edge commands to those modules' (main() does, for `run`)."""
     parser = argparse.ArgumentParser(
         prog="guidelube",
         description="Friction-aware lubrication of CNC linear guideways.",
@@ -97,7 +102,7 @@ def build_parser(*, with_tools: bool = True) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"guidelube {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
+    for name in modules:
         importlib.import_module(name).register(sub)
     for ep in _tool_entry_points() if with_tools else ():
         if ep.name in sub.choices:
@@ -121,8 +126,13 @@ def build_parser(*, with_tools: bool = True) -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     first = next((w for w in words if not w.startswith("-")), None)
-    # `guidelube run` starts faster without the entry-point scan; --help still lists all
-    parser = build_parser(with_tools=first not in EDGE_COMMANDS)
+    if words[:1] == ["run"]:
+        # the controller: only its own command (a top-level option before it, such as
+        # `guidelube -h run`, gets the whole tree as before)
+        parser = build_parser(with_tools=False, modules=(RUN_MODULE,))
+    else:
+        # `guidelube status` starts faster without the entry-point scan; --help lists all
+        parser = build_parser(with_tools=first not in EDGE_COMMANDS)
     args, unknown = parser.parse_known_args(words)
     if unknown and not getattr(args, "takes_any_arguments", False):
         # the command's own usage, not the top level's (`decide --frction` shows decide's)

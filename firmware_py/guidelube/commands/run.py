@@ -8,7 +8,6 @@ so `guidelube --help` stays fast.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
 import math
@@ -393,6 +392,8 @@ DRY_LABELS = {"IZ_lubricated_A": "IZ_A", "IX_lubricated_A": "IX_A"}
 
 
 def export_cuts_handler(args: argparse.Namespace) -> int:
+    import csv  # here, not at the top: the controller (`run`) never writes CSV
+
     from guidelube.state import open_readonly
     from guidelube.state.store import reading
 

@@ -27,7 +27,6 @@ import logging
 import re
 from dataclasses import dataclass
 from functools import cache
-from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -352,8 +351,9 @@ class ResolvedChannel:
 
 
 def profile_dir() -> Path:
-    """The packaged profiles."""
-    return Path(str(resources.files("guidelube") / "profiles"))
+    """The packaged profiles (package data beside the modules: guidelube/profiles/). Not
+    through importlib.resources, which the controller would import for this path alone."""
+    return Path(__file__).parent.parent / "profiles"
 
 
 def available_profiles(site_dir: Path | None = None) -> list[str]:
