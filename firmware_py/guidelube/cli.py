@@ -90,6 +90,16 @@ EDGE_COMMANDS = frozenset({"decide", "friction", "config", "fis", "io", "pump", 
 RUN_MODULE = "guidelube.commands.run"
 
 
+def _defer_metadata() -> None:
+    """importlib.metadata (with email, zipfile, csv, importlib.resources: about 1 MB and
+    20 ms on the box) stays out of the controller until something really uses it. Only
+    pydantic's plugin loader imports it there, at the first validator build, for
+    entry_points(), which PYDANTIC_DISABLE_PLUGINS=__all__ above never calls."""
+    from guidelube.lazy import defer_import
+
+    defer_import("importlib.metadata", functions=("entry_points",))
+
+
 def build_parser(*, with_tools: bool = True,
                  modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
     """The whole command tree; with_tools=False leaves the workstation commands out (the
@@ -129,6 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if words[:1] == ["run"]:
         # the controller: only its own command (a top-level option before it, such as
         # `guidelube -h run`, gets the whole tree as before)
+        _defer_metadata()
         parser = build_parser(with_tools=False, modules=(RUN_MODULE,))
     else:
         # `guidelube status` starts faster without the entry-point scan; --help lists all
