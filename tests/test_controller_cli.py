@@ -20,6 +20,9 @@ from guidelube_tools.sim.schedule import default_schedule  # noqa: E402
 from guidelube_tools.sim.server import SimServer  # noqa: E402
 
 SPEED = 100.0
+# what the controller process has no use for (importlib.metadata's own imports among them)
+RARELY_USED = ("csv", "zipfile", "email.message", "importlib.resources", "importlib.abc",
+               "importlib.metadata._meta")
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -49,6 +52,13 @@ def ran(tmp_path_factory):
             heavy = sorted(m for m in sys.modules
                            if m.split(".")[0] in ("scipy", "matplotlib", "skfuzzy", "rich", "numpy"))
             print("HEAVY=" + ",".join(heavy))
+            import json, linecache
+            print("LOADED=" + json.dumps({{
+                "commands": sorted(m for m in sys.modules if m.startswith("guidelube.commands.")),
+                "metadata": type(sys.modules.get("importlib.metadata")).__name__,
+                "stdlib": sorted(m for m in sys.modules if m in {RARELY_USED!r}),
+                "sources": sorted(k for k in linecache.cache if "guidelube" in k),
+            }}))
             sys.exit(rc)
         """)
         proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
@@ -70,6 +80,31 @@ def test_controller_process_imports_no_scipy_matplotlib_skfuzzy_rich_or_numpy(ra
     _, _, proc, _ = ran
     line = [x for x in proc.stdout.splitlines() if x.startswith("HEAVY=")]
     assert line == ["HEAVY="], proc.stdout
+
+
+def _loaded(proc: subprocess.CompletedProcess) -> dict:
+    line = [x for x in proc.stdout.splitlines() if x.startswith("LOADED=")]
+    assert len(line) == 1, proc.stdout
+    return json.loads(line[0].removeprefix("LOADED="))
+
+
+def test_controller_process_imports_only_the_run_command_module(ran):
+    # `guidelube run` registers its own command only: decide, fis, io, config never load
+    assert _loaded(ran[2])["commands"] == ["guidelube.commands.run"]
+
+
+def test_controller_process_does_not_load_importlib_metadata(ran):
+    # pydantic's plugin loader imports it at the top for entry_points(), which the
+    # controller never calls (plugins disabled): a stand-in until someone really uses it
+    loaded = _loaded(ran[2])
+    assert loaded["metadata"] == "_DeferredModule"
+    assert loaded["stdlib"] == []
+
+
+def test_controller_process_reads_no_source_of_its_own_modules(ran):
+    # the config fields' docstrings are read for the JSON schema only, not at import
+    # (pydantic's use_attribute_docstrings parsed every config class's source)
+    assert _loaded(ran[2])["sources"] == []
 
 
 def test_status_json_reports_counters_cycles_models_and_mode(ran):
