@@ -13,7 +13,9 @@ from guidelube.fis import Evaluator, load_fis
 
 pytest.importorskip("skfuzzy")
 
-from guidelube_tools.anfis.trainer import TrainOptions, run_training  # noqa: E402
+from guidelube_tools.anfis.data import read_dataset  # noqa: E402
+from guidelube_tools.anfis.select import Candidate  # noqa: E402
+from guidelube_tools.anfis.trainer import TrainOptions, cv_of, run_training  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "tools" / "guidelube_tools" / "sim" / "data"
@@ -101,12 +103,15 @@ def test_default_selection_picks_a_setup_that_generalises_better_than_the_source
     out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                     target="FKZ_N", folds=4, cv_epochs=3, epochs=5))
     ranking = out.scores
-    # 44 set-ups: 42 fuzzy (the --epochs given fixes their iterations), 2 baselines
-    assert len(ranking) == 44 and out.metrics["setups_searched"] == len(ranking)
+    # 32 set-ups: 30 fuzzy (the --epochs given fixes their iterations; none with more
+    # consequents than the 48 rows), 2 baselines
+    assert len(ranking) == 32 and out.metrics["setups_searched"] == len(ranking)
     assert [s.rmse for s in ranking] == sorted(s.rmse for s in ranking)
     chosen = ranking[0]
-    source_grid = [s for s in ranking if s.candidate.mf_counts == (4, 3, 4)
-                   and s.candidate.mf_type == "gbellmf" and s.candidate.order == 1]
+    # the source's grid, scored on the same folds, loses
+    source_grid = cv_of(Candidate(init="grid", mf_type="gbellmf", order=1, ridge=1e-9,
+                                  mf_counts=(4, 3, 4)).with_iterations(3),
+                        read_dataset(DATA / "table_4_6_friction.csv", INPUTS, "FKZ_N"), 4, 3, 0)
     assert source_grid and all(chosen.rmse < s.rmse for s in source_grid)
     assert out.metrics["grouped_cv_mape_pct"] == pytest.approx(chosen.grouped.mape_pct)
     assert out.metrics["cv_mape_pct"] == pytest.approx(chosen.random.mape_pct)

@@ -4,6 +4,7 @@ the trainer writes into each file (validation, training domain)."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +20,10 @@ from guidelube_tools.anfis.export import to_fis_model  # noqa: E402
 from guidelube_tools.anfis.folds import grouped_folds  # noqa: E402
 from guidelube_tools.anfis.hybrid import train as hybrid_train  # noqa: E402
 from guidelube_tools.anfis.init import genfis_grid  # noqa: E402
-from guidelube_tools.anfis.select import Estimate  # noqa: E402
+from guidelube_tools.anfis.select import Candidate, Estimate, consequent_count  # noqa: E402
 from guidelube_tools.anfis.trainer import (  # noqa: E402
     TrainOptions,
+    cv_of,
     level_counts,
     run_training,
     training_domain,
@@ -32,8 +34,12 @@ DATA = REPO / "tools" / "guidelube_tools" / "sim" / "data"
 INPUTS = ["speed_rpm", "doc_mm", "feed_mm_rev"]
 
 
+def friction_data():  # type: ignore[no-untyped-def]
+    return read_dataset(DATA / "table_4_6_friction.csv", INPUTS, "FKZ_N")
+
+
 def friction() -> tuple[np.ndarray, np.ndarray]:
-    ds = read_dataset(DATA / "table_4_6_friction.csv", INPUTS, "FKZ_N")
+    ds = friction_data()
     return ds.x, ds.y
 
 
@@ -177,9 +183,13 @@ def test_default_training_never_ships_worse_than_the_best_baseline_and_fills_the
     assert out.cv is not None and out.cv.grouped is not None
     assert out.cv.grouped.rmse <= min(s.grouped.rmse for s in baselines if s.grouped)
     assert [s.rmse for s in out.scores] == sorted(s.rmse for s in out.scores)
-    # the source's grid is in the search and loses between the grid points
-    source = [s for s in out.scores if s.candidate.mf_counts == (4, 3, 4)
-              and s.candidate.mf_type == "gbellmf" and s.candidate.order == 1]
+    # no set-up with more consequents than rows is searched (the source's [4 3 4] first
+    # order has 192 for 48): asked for, it loses between the grid points on the same folds
+    assert all(s.candidate.is_baseline or consequent_count(
+        math.prod(s.candidate.mf_counts) or s.candidate.clusters, 3, s.candidate.order) <= 48
+        for s in out.scores)
+    source = cv_of(Candidate(init="grid", mf_type="gbellmf", order=1, ridge=1e-9,
+                             mf_counts=(4, 3, 4)), friction_data(), 8, 10, 0)
     assert source and all(out.cv.rmse < s.rmse for s in source)
     m = out.metrics
     assert m["selected_by"] == "grouped-cv" and m["grouped_cv_folds"] == 17

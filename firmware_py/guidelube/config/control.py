@@ -13,16 +13,17 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from guidelube.config.base import Section
+from guidelube.core import source
 
 # Far beyond any sensible margin (the source's levels are 15 N wide); a typo, not a choice.
 MAX_FRICTION_MARGIN_N = 1000.0
 
 
 class ControlConfig(Section):
-    friction_levels_n: tuple[float, ...] = (515.0, 530.0, 545.0, 560.0)
+    friction_levels_n: tuple[float, ...] = source.FRICTION_LEVELS_N
     """Upper bounds of the friction levels, N, strictly increasing. Level k (1-based)
     covers (bound[k-2], bound[k-1]]; the last level is everything above the last bound."""
-    base_pri_s: tuple[float, ...] = (10.0, 15.0, 20.0, 25.0, 30.0)
+    base_pri_s: tuple[float, ...] = source.BASE_PRI_S
     """Base pump response interval (pump ON time) of each friction level, s: one more
     value than friction_levels_n, never decreasing."""
     pause_s: float = Field(300.0, gt=0, le=86_400)

@@ -48,7 +48,9 @@ FCM_MAXITER = 500
 def fuzzy_cmeans(samples: list[FloatArray], clusters: int, seed: int) -> list[FloatArray]:
     """Fuzzy c-means (Bezdek; the algorithm and seeded start of scikit-fuzzy's `cmeans`,
     which the tests use as the oracle) on several data sets at once: the CV folds' training
-    rows, padded to one array, each stopping on its own. Returns the memberships (C, n_f)."""
+    rows, padded to one array, each stopping on its own (a stopped one leaves the batch, so
+    the slowest fold does not keep the others' arithmetic going). Returns the memberships
+    (C, n_f)."""
     eps = np.finfo(np.float64).eps
     m = FCM_FUZZINESS
     n_max = max(z.shape[0] for z in samples)
@@ -61,24 +63,35 @@ def fuzzy_cmeans(samples: list[FloatArray], clusters: int, seed: int) -> list[Fl
         live[f, 0, : z.shape[0]] = 1.0
         u0 = np.random.RandomState(seed).rand(clusters, z.shape[0])
         u[f, :, : z.shape[0]] = np.fmax(u0 / u0.sum(axis=0, keepdims=True), eps)
-    running = np.ones(f_count, dtype=bool)
+    done = np.empty_like(u)
+    run = np.arange(f_count)  # the folds still iterating; the arrays below hold only them
+    x, lv, cur = data, live, u
+    tol2 = FCM_ERROR * FCM_ERROR
     for _ in range(FCM_MAXITER):
-        prev = u
-        un = prev / np.where(live > 0, prev.sum(axis=1, keepdims=True), 1.0)
-        um = np.fmax(un, eps) ** m * live
-        centres = um @ data / um.sum(axis=2, keepdims=True)
-        d = np.sqrt(((data[:, None, :, :] - centres[:, :, None, :]) ** 2).sum(axis=-1))
-        d = np.fmax(d, eps)
-        # u_ij = d_ij^(-2/(m-1)) / sum_k d_kj^(-2/(m-1)), scaled by the column's largest
-        # distance first so that the power cannot overflow
-        t = np.fmax(d / d.max(axis=1, keepdims=True), eps) ** (-2.0 / (m - 1.0))
-        new = t / t.sum(axis=1, keepdims=True) * live
-        u = np.where(running[:, None, None], new, prev)
-        change = np.sqrt(((u - prev) ** 2).sum(axis=(1, 2)))
-        running &= change >= FCM_ERROR
-        if not running.any():
-            break
-    return [u[f, :, : z.shape[0]] for f, z in enumerate(samples)]
+        prev = cur
+        un = prev / np.where(lv > 0, prev.sum(axis=1, keepdims=True), 1.0)
+        um = (un * un if m == 2.0 else np.fmax(un, eps) ** m) * lv
+        centres = um @ x / um.sum(axis=2, keepdims=True)
+        d2 = ((x[:, None, :, :] - centres[:, :, None, :]) ** 2).sum(axis=-1)
+        if m == 2.0:
+            # u_ij = d_ij^-2 / sum_k d_kj^-2 (d at least eps, as below: no overflow)
+            t = 1.0 / np.fmax(d2, eps * eps)
+        else:
+            # u_ij = d_ij^(-2/(m-1)) / sum_k d_kj^(-2/(m-1)), scaled by the column's largest
+            # distance first so that the power cannot overflow
+            d = np.fmax(np.sqrt(d2), eps)
+            t = np.fmax(d / d.max(axis=1, keepdims=True), eps) ** (-2.0 / (m - 1.0))
+        cur = t / t.sum(axis=1, keepdims=True) * lv
+        going = ((cur - prev) ** 2).sum(axis=(1, 2)) >= tol2
+        if not going.all():
+            stopped = ~going
+            done[run[stopped]] = cur[stopped]
+            run, x, lv, cur = run[going], x[going], lv[going], cur[going]
+            if run.size == 0:
+                break
+    else:
+        done[run] = cur
+    return [done[f, :, : z.shape[0]] for f, z in enumerate(samples)]
 
 
 def genfis_fcm(x: FloatArray, clusters: int, order: int, seed: int) -> Anfis:

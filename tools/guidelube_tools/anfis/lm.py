@@ -128,6 +128,8 @@ def _regressors(st: _Structure, z: FloatArray) -> FloatArray:
 
 def _design(w: FloatArray, total: FloatArray, reg: FloatArray) -> tuple[FloatArray, FloatArray]:
     wbar = w / np.maximum(total, MIN_TOTAL_FIRING)[..., None]
+    if reg.shape[1] == 1:  # zero order: the regressor is the constant 1, A is wbar itself
+        return wbar, wbar
     f_count, n, r = wbar.shape
     return (wbar[..., None] * reg[None, :, None, :]).reshape(f_count, n, r * reg.shape[1]), wbar
 
@@ -142,6 +144,36 @@ class _Eval:
     gram: FloatArray  # (F, P, P) with the ridge; dual: the kernel (F, N, N) with the ridge
     fired: tuple[FloatArray, FloatArray, list[FloatArray]] | None  # single-chunk firing
     design: tuple[FloatArray, FloatArray] | None = None  # single chunk: A and wbar
+
+    def take(self, idx: np.ndarray) -> _Eval:
+        """The folds idx only."""
+        fired = None
+        if self.fired is not None:
+            w, total, mus = self.fired
+            fired = (w[idx], total[idx], [m[idx] for m in mus])
+        design = None if self.design is None else (self.design[0][idx], self.design[1][idx])
+        return _Eval(theta=[t[idx] for t in self.theta], c=self.c[idx], sse=self.sse[idx],
+                     gram=self.gram[idx], fired=fired, design=design)
+
+    def update(self, sel: np.ndarray, other: _Eval) -> None:
+        """Take the folds sel (a mask) from other, in place."""
+        for t, o in zip(self.theta, other.theta, strict=True):
+            t[sel] = o[sel]
+        self.c[sel] = other.c[sel]
+        self.sse[sel] = other.sse[sel]
+        self.gram[sel] = other.gram[sel]
+        if self.fired is not None and other.fired is not None:
+            for mine, theirs in zip(self.fired[:2], other.fired[:2], strict=True):
+                mine[sel] = theirs[sel]
+            for mine, theirs in zip(self.fired[2], other.fired[2], strict=True):
+                mine[sel] = theirs[sel]
+        else:
+            self.fired = None
+        if self.design is not None and other.design is not None:
+            for mine, theirs in zip(self.design, other.design, strict=True):
+                mine[sel] = theirs[sel]
+        else:
+            self.design = None
 
 
 class _Problem:
@@ -160,6 +192,10 @@ class _Problem:
         # solve in row space, K = A A^T (N x N), instead of P x P normal equations
         self.dual = self.single and p > z.shape[0]
         self.yy = (weights * y * y).sum(axis=1)  # y is (F, N): centred per fold
+        # A^T W A as (sqrt(W) A)^T (sqrt(W) A): one operand twice, which BLAS does in half
+        # the time of two (the row weights are 0 and 1 in the CV, all 1 in a plain fit)
+        self.sw = np.sqrt(weights)
+        self.swy = self.sw * y
 
     def chunks(self) -> list[tuple[int, int]]:
         n = self.z.shape[0]
@@ -179,9 +215,9 @@ class _Problem:
                 return None
             w, total, mus = _firing(self.st, self.z[s:e], theta)
             a, wbar = _design(w, total, self.reg[s:e])
-            aw = a * self.wt[:, s:e, None]
-            gram += np.matmul(aw.transpose(0, 2, 1), a)
-            rhs += np.einsum("fnp,fn->fp", aw, self.y[:, s:e])
+            aw = a * self.sw[:, s:e, None]
+            gram += np.matmul(aw.transpose(0, 2, 1), aw)
+            rhs += np.einsum("fnp,fn->fp", aw, self.swy[:, s:e])
             if self.single:
                 fired = (w, total, mus)
                 design = (a, wbar)
@@ -229,8 +265,15 @@ class _Problem:
             out[:, s:e] = np.einsum("fnr,nk,frk->fn", wbar, self.reg[s:e], cons)
         return out
 
-    def jacobian(self, ev: _Eval) -> tuple[FloatArray, FloatArray] | None:
-        """(H, g): the projected Gauss-Newton matrix and J^T r per fold."""
+    def jacobian(self, ev: _Eval, idx: np.ndarray | None = None,
+                 ) -> tuple[FloatArray, FloatArray] | None:
+        """(H, g): the projected Gauss-Newton matrix and J^T r per fold (of the folds idx
+        only, when given: the others' parameters did not move)."""
+        if idx is not None:
+            ev = ev.take(idx)
+            wt, sw, y, lam = self.wt[idx], self.sw[idx], self.y[idx], self.lam[idx]
+        else:
+            wt, sw, y, lam = self.wt, self.sw, self.y, self.lam
         st = self.st
         f_count = ev.c.shape[0]
         q = sum(t.shape[1] * t.shape[2] for t in ev.theta)
@@ -248,7 +291,7 @@ class _Problem:
             a, wbar = ev.design if ev.design is not None else _design(w, total, reg)
             f = np.einsum("nk,frk->fnr", reg, cons)
             out = (wbar * f).sum(axis=-1)
-            r = self.y[:, s:e] - out
+            r = y[:, s:e] - out
             safe_total = np.maximum(total, MIN_TOTAL_FIRING)
             d_w = (f - out[..., None]) / safe_total[..., None]
             d_w[total < COVERED_FIRING] = 0.0
@@ -261,15 +304,20 @@ class _Problem:
                 dmu = mf_grad(st.mf_type, z[:, i], ev.theta[i], mu)
                 cols.append((d_mu[..., None] * dmu).reshape(f_count, e - s, -1))
             jac = np.concatenate(cols, axis=-1)  # (F, n, Q): d out / d theta
-            jw = jac * self.wt[:, s:e, None]
-            jtj += np.matmul(jw.transpose(0, 2, 1), jac)
-            jtr += np.einsum("fnq,fn->fq", jw, r)
             if self.dual:
+                jw = jac * wt[:, s:e, None]
+                jtj += np.matmul(jw.transpose(0, 2, 1), jac)
+                jtr += np.einsum("fnq,fn->fq", jw, r)
                 # (A^T W J)^T G^-1 (A^T W J) = (WJ)^T K (K + lambda)^-1 (WJ), K = WAA^TW
-                kj = np.matmul(ev.gram, jw) - self.lam[:, None, None] * jw
+                kj = np.matmul(ev.gram, jw) - lam[:, None, None] * jw
                 proj = np.matmul(kj.transpose(0, 2, 1), _solve(ev.gram, jw))
                 return jtj - proj, jtr
-            atj += np.matmul((a * self.wt[:, s:e, None]).transpose(0, 2, 1), jac)
+            # J^T W J, J^T W r and A^T W J, each through sqrt(W) (see _Problem)
+            swc = sw[:, s:e, None]
+            js = jac * swc
+            jtj += np.matmul(js.transpose(0, 2, 1), js)
+            jtr += np.einsum("fnq,fn->fq", js, r * sw[:, s:e])
+            atj += np.matmul((a * swc).transpose(0, 2, 1), js)
         proj = np.matmul(atj.transpose(0, 2, 1), _solve(ev.gram, atj))
         return jtj - proj, jtr
 
@@ -301,6 +349,7 @@ def train_batch(
     trace: list[FloatArray] | None = None,
     should_stop: Callable[[], bool] | None = None,
     on_iteration: Callable[[int, float, float | None], None] | None = None,
+    keep_models: bool = True,
 ) -> list[TrainResult] | None:
     """Train F models of one structure (same MF type, rules, order and normalisation) on
     raw x (N, n), y (N,), fold f on the rows where weights[f] is 1. Returns one result per
@@ -308,7 +357,8 @@ def train_batch(
     parameters are the best on the training data; with `check`, one model only, those of
     minimum checking error are kept). `trace`, when given, receives every fold's
     predictions on every row (F, N) after each iteration (the CV's early stopping). Stopped: the results so far, marked interrupted;
-    None if stopped before the first evaluation."""
+    None if stopped before the first evaluation. keep_models=False: the results carry
+    the models given, untrained (a caller that wants only `trace` saves a model per fold)."""
     base = models[0]
     f_count = len(models)
     stop = should_stop or (lambda: False)
@@ -341,15 +391,22 @@ def train_batch(
         trace.append(prob.predict_all(current) + centre[:, None])
     if on_iteration is not None:
         on_iteration(1, float(history[0][0]), snapshot.last)
-    need_jacobian = True
+    # the folds whose parameters moved since their Jacobian was made (all, at first)
+    moved: np.ndarray | None = None
     hg: tuple[FloatArray, FloatArray] | None = None
     for it in range(2, iterations + 1 if tune_premise else 1):
-        if need_jacobian:
+        if hg is None:
             hg = prob.jacobian(current)
-            if hg is None:
-                interrupted = True
-                break
-        assert hg is not None
+        elif moved is not None and moved.any():
+            part = prob.jacobian(current, np.flatnonzero(moved))
+            if part is not None:
+                hg[0][moved], hg[1][moved] = part
+            else:
+                hg = None
+        if hg is None:
+            interrupted = True
+            break
+        moved = None
         h, g = hg
         q = h.shape[1]
         diag = np.maximum(np.einsum("fqq->fq", h), 0.0)
@@ -374,33 +431,13 @@ def train_batch(
             break
         better = active & np.isfinite(candidate.sse) & (candidate.sse < current.sse)
         gain = np.where(better, (current.sse - candidate.sse) / np.maximum(current.sse, 1e-300), 0.0)
-        if better.any():
-            sel = better
-            theta = [np.where(sel[:, None, None], tn, to) for tn, to in zip(trial, theta, strict=True)]
-            merged = _Eval(
-                theta=theta,
-                c=np.where(sel[:, None], candidate.c, current.c),
-                sse=np.where(sel, candidate.sse, current.sse),
-                gram=np.where(sel[:, None, None], candidate.gram, current.gram),
-                fired=None,
-            )
-            if candidate.design is not None and current.design is not None:
-                merged.design = (
-                    np.where(sel[:, None, None], candidate.design[0], current.design[0]),
-                    np.where(sel[:, None, None], candidate.design[1], current.design[1]),
-                )
-            if candidate.fired is not None and current.fired is not None:
-                w_new, t_new, mu_new = candidate.fired
-                w_old, t_old, mu_old = current.fired
-                merged.fired = (
-                    np.where(sel[:, None, None], w_new, w_old),
-                    np.where(sel[:, None], t_new, t_old),
-                    [np.where(sel[:, None, None], a, b) for a, b in zip(mu_new, mu_old, strict=True)],
-                )
-            current = merged
-            need_jacobian = True
-        else:
-            need_jacobian = False
+        if better.all():
+            current = candidate
+            moved = better
+        elif better.any():
+            current.update(better, candidate)  # current's arrays are this loop's own
+            moved = better
+        theta = current.theta
         damping = np.where(better, damping * DAMPING_DOWN, np.where(active, damping * DAMPING_UP, damping))
         active &= ~(better & (gain < REL_TOL))
         active &= damping < MAX_DAMPING
@@ -415,7 +452,7 @@ def train_batch(
             break
     results = []
     for f, m in enumerate(models):
-        out = _model_of(m, theta, current.c, f, centre, st)
+        out = _model_of(m, theta, current.c, f, centre, st) if keep_models else m
         hist = [float(h[f]) for h in history]
         res = TrainResult(model=out, train_rmse=hist, step_sizes=[0.0] * len(hist),
                           best_epoch=len(hist), epochs_run=len(hist), interrupted=interrupted)

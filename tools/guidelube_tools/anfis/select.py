@@ -189,11 +189,22 @@ def mape_pct(y: FloatArray, pred: FloatArray) -> float:
     return float(np.mean(np.abs((pred[nz] - y[nz]) / y[nz])) * 100.0)
 
 
+def consequent_count(rules: int, n_inputs: int, order: int) -> int:
+    return rules * (n_inputs + 1 if order == 1 else 1)
+
+
 def default_candidates(x: FloatArray) -> list[Candidate]:
     """The search space: the baselines; uniform grids of 2 and 3 MFs and the data's own
     grid (up to 4 MFs per input: the source's [4 3 4] here), both bell and Gaussian MFs,
-    zero and first order, three ridges; and FCM rule bases of 4 and 8 clusters."""
-    n_in = x.shape[1]
+    zero and first order, three ridges; and FCM rule bases of 4 and 8 clusters.
+
+    A set-up with more consequent parameters than the data have rows is left out (the
+    source's [4 3 4] first order: 192 for 48 rows; [3 3 3] first order: 108): its least
+    squares is underdetermined, it interpolates every training row whatever the premise,
+    and only the ridge picks among the solutions. On the source's data every such set-up
+    lost to the linear regression on the grouped estimate (and swung far on the random
+    one), and they were a third of the search's time. `--mf` asks for one all the same."""
+    n_rows, n_in = x.shape
     own = tuple(int(min(4, max(2, len(np.unique(x[:, i]))))) for i in range(n_in))
     shapes: list[tuple[int, ...]] = []
     for shape in ((2,) * n_in, (3,) * n_in, own):
@@ -204,9 +215,10 @@ def default_candidates(x: FloatArray) -> list[Candidate]:
     out += [
         Candidate(init="grid", mf_type=t, order=o, ridge=r, mf_counts=s)
         for s in shapes for t in ("gbellmf", "gaussmf") for o in (0, 1) for r in ridges
+        if consequent_count(math.prod(s), n_in, o) <= n_rows
     ]
     for clusters in (4, 8):
-        if clusters < x.shape[0]:
+        if clusters < n_rows and consequent_count(clusters, n_in, 1) <= n_rows:
             out += [Candidate(init="fcm", mf_type="gaussmf", order=1, ridge=r,
                               clusters=clusters) for r in ridges]
     return out
@@ -253,7 +265,8 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
         ridges = np.repeat([c.ridge for c in group], len(folds))
         trace: list[FloatArray] = []
         results = lm.train_batch(inits * g, x, y, np.tile(weights, (g, 1)), epochs,
-                                 ridge=ridges, trace=trace, should_stop=should_stop)
+                                 ridge=ridges, trace=trace, should_stop=should_stop,
+                                 keep_models=False)
         if results is None or any(r.interrupted for r in results):
             return None
         out = []

@@ -407,9 +407,9 @@ def level_counts(est: Estimate, levels_n: tuple[float, ...] | None = None) -> di
     that hold out every input at once (the conditions between the grid in all inputs)."""
     from bisect import bisect_left
 
-    from guidelube.config.control import ControlConfig
+    from guidelube.core import source  # the config's default, without the config models
 
-    bounds = levels_n if levels_n is not None else ControlConfig().friction_levels_n
+    bounds = levels_n if levels_n is not None else source.FRICTION_LEVELS_N
 
     def count(e: Estimate) -> dict[str, int]:
         lv_a = np.array([bisect_left(bounds, float(v)) for v in e.actual])
@@ -426,8 +426,9 @@ def level_counts(est: Estimate, levels_n: tuple[float, ...] | None = None) -> di
 
 
 def cv_of(candidate: Candidate, data: Dataset, folds: int, epochs: int, seed: int,
-          optimiser: str = "lm") -> CvScore | None:
-    """Both CV estimates of one set-up on a data set (used by the benchmarks and tests)."""
+          optimiser: str = "lm") -> list[CvScore] | None:
+    """Both CV estimates of one set-up on a data set, one score per LM iteration count
+    (used by the tests); None if stopped."""
     random, grouped = make_folds(data.x, list(data.inputs), folds, seed)
     return cross_validate(candidate, data.x, data.y, random, grouped, epochs, seed, optimiser)
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import math
+import os
 import signal
 import sys
 from pathlib import Path
@@ -87,11 +89,15 @@ def register(subparsers: Any) -> None:
 
 
 def _require_tools() -> None:
+    # installed is enough: importing scipy, scikit-fuzzy and matplotlib here cost more than
+    # half of a default training's CPU time; each is imported where it is used
     for module in ("numpy", "skfuzzy", "matplotlib", "rich", "scipy"):
         try:
-            importlib.import_module(module)
-        except ImportError:
-            raise MissingExtraError("train", module) from None
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):  # a parent that fails, or a module set to None
+            found = False
+        if not found:
+            raise MissingExtraError("train", module)
 
 
 class _StopFlag:
@@ -164,11 +170,15 @@ def _mark_lubricated(fis: Any, target: str) -> Any:
 def handle_train(args: argparse.Namespace) -> int:
     _lubricated_options(args)
     _require_tools()
+    # The trainer's matrices are small (a few hundred square at most, batched over the
+    # folds): BLAS threads only add contention, and CPU time (twice as much on 48 rows).
+    # Set before numpy loads; a caller's own setting wins.
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     from guidelube.fis import save_fis
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from guidelube_tools.anfis import report as report_mod
     from guidelube_tools.anfis.trainer import Progress as Hooks
     from guidelube_tools.anfis.trainer import TrainOptions, run_training
 
@@ -224,6 +234,8 @@ def handle_train(args: argparse.Namespace) -> int:
     save_fis(outcome.fis, args.output)
     report_dir = None
     if args.report:
+        from guidelube_tools.anfis import report as report_mod
+
         report_dir = str(report_mod.write_report(outcome, args.report))
     m = outcome.metrics
     if args.json:
