@@ -157,6 +157,36 @@ def test_batched_folds_train_as_each_fold_would_alone() -> None:
         assert np.allclose(batch[k].model.predict(x), alone[0].model.predict(x), rtol=1e-7)
 
 
+@pytest.mark.parametrize("keep_firing", [True, False])
+def test_data_in_many_chunks_train_as_in_one(monkeypatch, keep_firing) -> None:  # type: ignore[no-untyped-def]
+    # chunking (large data), with and without the firing kept between passes, and folds
+    # that move at different iterations (the in-place merge and the partial Jacobians) give
+    # the one-chunk result, trace and all
+    rng = np.random.default_rng(3)
+    x = rng.uniform(0, 1, (3000, 3))
+    y = 10 * np.sin(3 * x[:, 0]) + 5 * x[:, 1] ** 2 + 3 * x[:, 2] + rng.normal(0, 0.3, 3000)
+    init = genfis_grid(x, [3, 2, 2], "gbellmf", 1)
+    masks = np.stack([x[:, 0] < 0.6, x[:, 1] > 0.3, np.ones(3000, dtype=bool)]).astype(float)
+
+    def run():  # type: ignore[no-untyped-def]
+        trace: list[np.ndarray] = []
+        res = lm.train_batch([init.copy() for _ in masks], x, y, masks, 6,
+                             ridge=np.array([1e-6, 1e-4, 1e-2]), trace=trace)
+        assert res is not None
+        return res, trace
+
+    monkeypatch.setattr(lm, "CHUNK_BYTES", 2**30)  # one chunk
+    one, one_trace = run()
+    monkeypatch.setattr(lm, "CHUNK_BYTES", 3 * 48 * 8 * 3 * 200)  # 200 rows a chunk
+    monkeypatch.setattr(lm, "FIRING_CACHE_BYTES", 2**40 if keep_firing else 0)
+    many, many_trace = run()
+    for a, b in zip(one, many, strict=True):
+        assert a.train_rmse == pytest.approx(b.train_rmse, rel=1e-6)  # sums in another order
+        assert np.allclose(a.model.predict(x), b.model.predict(x), rtol=1e-6, atol=1e-6)
+    assert len(one_trace) == len(many_trace) == 6
+    assert all(np.allclose(p, q, rtol=1e-6, atol=1e-6) for p, q in zip(one_trace, many_trace, strict=True))
+
+
 def test_level_counts_say_right_too_low_and_too_high() -> None:
     est = Estimate("grouped-cv", 2, np.arange(4), np.array([1, 1, 3, 3]),
                    actual=np.array([510.0, 540.0, 550.0, 565.0]),

@@ -66,13 +66,18 @@ def fuzzy_cmeans(samples: list[FloatArray], clusters: int, seed: int) -> list[Fl
     done = np.empty_like(u)
     run = np.arange(f_count)  # the folds still iterating; the arrays below hold only them
     x, lv, cur = data, live, u
+    xt = np.ascontiguousarray(data.transpose(0, 2, 1))  # (F, d, N): one input's row at a time
     tol2 = FCM_ERROR * FCM_ERROR
     for _ in range(FCM_MAXITER):
         prev = cur
         un = prev / np.where(lv > 0, prev.sum(axis=1, keepdims=True), 1.0)
         um = (un * un if m == 2.0 else np.fmax(un, eps) ** m) * lv
         centres = um @ x / um.sum(axis=2, keepdims=True)
-        d2 = ((x[:, None, :, :] - centres[:, :, None, :]) ** 2).sum(axis=-1)
+        # squared distances (F, C, N), summed an input at a time (a 4-d broadcast was the
+        # slowest line of the loop)
+        d2 = (centres[:, :, 0, None] - xt[:, None, 0, :]) ** 2
+        for j in range(1, xt.shape[1]):
+            d2 += (centres[:, :, j, None] - xt[:, None, j, :]) ** 2
         if m == 2.0:
             # u_ij = d_ij^-2 / sum_k d_kj^-2 (d at least eps, as below: no overflow)
             t = 1.0 / np.fmax(d2, eps * eps)
@@ -86,7 +91,7 @@ def fuzzy_cmeans(samples: list[FloatArray], clusters: int, seed: int) -> list[Fl
         if not going.all():
             stopped = ~going
             done[run[stopped]] = cur[stopped]
-            run, x, lv, cur = run[going], x[going], lv[going], cur[going]
+            run, x, xt, lv, cur = run[going], x[going], xt[going], lv[going], cur[going]
             if run.size == 0:
                 break
     else:

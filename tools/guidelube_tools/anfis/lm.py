@@ -46,6 +46,11 @@ MAX_BELL_SLOPE = 20.0
 CENTRE_MARGIN = 0.5
 # bytes of the largest per-chunk array (folds x rows x consequent parameters)
 CHUNK_BYTES = 8 * 2**20
+# data in several chunks: the firing strengths of an evaluation are kept for the Jacobian
+# of the same premise (the next pass when the step is accepted) up to this many bytes;
+# two evaluations are alive at once (the current and the trial). 100,000 rows of a 27-rule
+# grid fit (30 MB: 15 % less CPU, peak memory 65 -> 144 MB); a million rows do not.
+FIRING_CACHE_BYTES = 32 * 2**20
 
 
 def mf_eval(mf_type: str, z: FloatArray, params: FloatArray) -> FloatArray:
@@ -131,7 +136,14 @@ def _design(w: FloatArray, total: FloatArray, reg: FloatArray) -> tuple[FloatArr
     if reg.shape[1] == 1:  # zero order: the regressor is the constant 1, A is wbar itself
         return wbar, wbar
     f_count, n, r = wbar.shape
-    return (wbar[..., None] * reg[None, :, None, :]).reshape(f_count, n, r * reg.shape[1]), wbar
+    k = reg.shape[1]
+    a = np.empty((f_count, n, r, k))
+    for j in range(k):  # a column of the regressors at a time: several times a broadcast's speed
+        np.multiply(wbar, reg[None, :, j, None], out=a[..., j])
+    return a.reshape(f_count, n, r * k), wbar
+
+
+Fired = tuple[FloatArray, FloatArray, list[FloatArray]]  # w, total, memberships of a chunk
 
 
 @dataclass
@@ -142,16 +154,15 @@ class _Eval:
     c: FloatArray  # (F, P)
     sse: FloatArray  # (F,)
     gram: FloatArray  # (F, P, P) with the ridge; dual: the kernel (F, N, N) with the ridge
-    fired: tuple[FloatArray, FloatArray, list[FloatArray]] | None  # single-chunk firing
-    design: tuple[FloatArray, FloatArray] | None = None  # single chunk: A and wbar
+    fired: list[Fired] | None  # per chunk, when kept (one chunk, or within FIRING_CACHE_BYTES)
+    design: list[tuple[FloatArray, FloatArray]] | None = None  # one chunk: A and wbar
 
     def take(self, idx: np.ndarray) -> _Eval:
         """The folds idx only."""
         fired = None
         if self.fired is not None:
-            w, total, mus = self.fired
-            fired = (w[idx], total[idx], [m[idx] for m in mus])
-        design = None if self.design is None else (self.design[0][idx], self.design[1][idx])
+            fired = [(w[idx], total[idx], [m[idx] for m in mus]) for w, total, mus in self.fired]
+        design = None if self.design is None else [(a[idx], wb[idx]) for a, wb in self.design]
         return _Eval(theta=[t[idx] for t in self.theta], c=self.c[idx], sse=self.sse[idx],
                      gram=self.gram[idx], fired=fired, design=design)
 
@@ -163,15 +174,15 @@ class _Eval:
         self.sse[sel] = other.sse[sel]
         self.gram[sel] = other.gram[sel]
         if self.fired is not None and other.fired is not None:
-            for mine, theirs in zip(self.fired[:2], other.fired[:2], strict=True):
-                mine[sel] = theirs[sel]
-            for mine, theirs in zip(self.fired[2], other.fired[2], strict=True):
-                mine[sel] = theirs[sel]
+            for ours, new in zip(self.fired, other.fired, strict=True):
+                for mine, theirs in zip([*ours[:2], *ours[2]], [*new[:2], *new[2]], strict=True):
+                    mine[sel] = theirs[sel]
         else:
             self.fired = None
         if self.design is not None and other.design is not None:
-            for mine, theirs in zip(self.design, other.design, strict=True):
-                mine[sel] = theirs[sel]
+            for ours_d, new_d in zip(self.design, other.design, strict=True):
+                for mine, theirs in zip(ours_d, new_d, strict=True):
+                    mine[sel] = theirs[sel]
         else:
             self.design = None
 
@@ -196,6 +207,9 @@ class _Problem:
         # the time of two (the row weights are 0 and 1 in the CV, all 1 in a plain fit)
         self.sw = np.sqrt(weights)
         self.swy = self.sw * y
+        self.unit = bool(np.all(weights == 1.0))  # a plain fit: no weighting to apply
+        per_fire = weights.shape[0] * (st.n_rules + 1 + sum(st.counts)) * 8
+        self.keep_firing = self.single or z.shape[0] * per_fire <= FIRING_CACHE_BYTES
 
     def chunks(self) -> list[tuple[int, int]]:
         n = self.z.shape[0]
@@ -208,19 +222,20 @@ class _Problem:
         p = self.st.n_rules * self.st.k
         gram = np.zeros((f_count, p, p))
         rhs = np.zeros((f_count, p))
-        fired = None
-        design = None
+        fired: list[Fired] | None = [] if self.keep_firing else None
+        design: list[tuple[FloatArray, FloatArray]] | None = [] if self.single else None
         for s, e in self.chunks():
             if self.stop():
                 return None
             w, total, mus = _firing(self.st, self.z[s:e], theta)
             a, wbar = _design(w, total, self.reg[s:e])
-            aw = a * self.sw[:, s:e, None]
+            aw = a if self.unit else a * self.sw[:, s:e, None]
             gram += np.matmul(aw.transpose(0, 2, 1), aw)
             rhs += np.einsum("fnp,fn->fp", aw, self.swy[:, s:e])
-            if self.single:
-                fired = (w, total, mus)
-                design = (a, wbar)
+            if fired is not None:
+                fired.append((w, total, mus))
+            if design is not None:
+                design.append((a, wbar))
         sse_gram = gram.copy()
         idx = np.arange(p)
         gram[:, idx, idx] += self.lam[:, None]
@@ -247,8 +262,8 @@ class _Problem:
         c = np.einsum("fnp,fn->fp", aw, alpha)
         r = self.wt * (self.y - np.einsum("fnp,fp->fn", a, c))
         sse = (r * r).sum(axis=1)
-        return _Eval(theta=theta, c=c, sse=sse, gram=kern, fired=(w, total, mus),
-                     design=(a, wbar))
+        return _Eval(theta=theta, c=c, sse=sse, gram=kern, fired=[(w, total, mus)],
+                     design=[(a, wbar)])
 
     def predict_all(self, ev: _Eval) -> FloatArray:
         """(F, N) outputs of every fold on every row (centred)."""
@@ -256,13 +271,14 @@ class _Problem:
         f_count = ev.c.shape[0]
         cons = ev.c.reshape(f_count, st.n_rules, st.k)
         out = np.empty((f_count, self.z.shape[0]))
-        for s, e in self.chunks():
+        for i, (s, e) in enumerate(self.chunks()):
             if ev.design is not None:
-                wbar = ev.design[1]
+                wbar = ev.design[i][1]
             else:
-                w, total, _ = _firing(st, self.z[s:e], ev.theta)
-                _, wbar = _design(w, total, self.reg[s:e])
-            out[:, s:e] = np.einsum("fnr,nk,frk->fn", wbar, self.reg[s:e], cons)
+                w, total, _ = ev.fired[i] if ev.fired is not None else _firing(st, self.z[s:e], ev.theta)
+                wbar = w / np.maximum(total, MIN_TOTAL_FIRING)[..., None]
+            rule_out = np.matmul(self.reg[None, s:e], cons.transpose(0, 2, 1))  # (F, n, R)
+            out[:, s:e] = (wbar * rule_out).sum(axis=-1)
         return out
 
     def jacobian(self, ev: _Eval, idx: np.ndarray | None = None,
@@ -282,14 +298,14 @@ class _Problem:
         jtr = np.zeros((f_count, q))
         atj = np.zeros((f_count, p, q))
         cons = ev.c.reshape(f_count, st.n_rules, st.k)
-        for s, e in self.chunks():
+        for i, (s, e) in enumerate(self.chunks()):
             if self.stop():
                 return None
             z = self.z[s:e]
-            w, total, mus = ev.fired if ev.fired is not None else _firing(st, z, ev.theta)
+            w, total, mus = ev.fired[i] if ev.fired is not None else _firing(st, z, ev.theta)
             reg = self.reg[s:e]
-            a, wbar = ev.design if ev.design is not None else _design(w, total, reg)
-            f = np.einsum("nk,frk->fnr", reg, cons)
+            a, wbar = ev.design[i] if ev.design is not None else _design(w, total, reg)
+            f = np.matmul(reg[None], cons.transpose(0, 2, 1))  # (F, n, R): each rule's output
             out = (wbar * f).sum(axis=-1)
             r = y[:, s:e] - out
             safe_total = np.maximum(total, MIN_TOTAL_FIRING)
@@ -313,11 +329,15 @@ class _Problem:
                 proj = np.matmul(kj.transpose(0, 2, 1), _solve(ev.gram, jw))
                 return jtj - proj, jtr
             # J^T W J, J^T W r and A^T W J, each through sqrt(W) (see _Problem)
-            swc = sw[:, s:e, None]
-            js = jac * swc
+            if self.unit:
+                js, aw = jac, a
+                jtr += np.einsum("fnq,fn->fq", js, r)
+            else:
+                swc = sw[:, s:e, None]
+                js, aw = jac * swc, a * swc
+                jtr += np.einsum("fnq,fn->fq", js, r * sw[:, s:e])
             jtj += np.matmul(js.transpose(0, 2, 1), js)
-            jtr += np.einsum("fnq,fn->fq", js, r * sw[:, s:e])
-            atj += np.matmul((a * swc).transpose(0, 2, 1), js)
+            atj += np.matmul(aw.transpose(0, 2, 1), js)
         proj = np.matmul(atj.transpose(0, 2, 1), _solve(ev.gram, atj))
         return jtj - proj, jtr
 
