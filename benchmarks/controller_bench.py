@@ -1,7 +1,10 @@
 """Controller footprint: start-up time, resident memory (RSS, PSS) and CPU of `guidelube
 run` at its default poll rate (0.5 s, real clock) against the floor, a minimal pymodbus +
 paho polling script that sends the same requests (benchmarks/floor_poll.py), in one run,
-both polling the simulator (`guidelube sim`) on loopback.
+both polling the simulator (`guidelube sim`) on loopback, in two configurations in the
+same run: without MQTT (the config has no [mqtt]: the controller never imports paho, the
+floor holds an unconnected paho client) and with MQTT (both connect to a Mosquitto of
+their own on loopback, started here with its own config on a free port, as the tests do).
 
     .venv/bin/python benchmarks/controller_bench.py [--seconds 30] [--starts 5] [--box DIR]
 
@@ -27,10 +30,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests"))
 from controller_support import sim_controller_data, toml_dumps  # noqa: E402
+from mqtt_helpers import Broker  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 
@@ -82,10 +87,12 @@ def read_plan(cfg_path: Path) -> list[dict[str, object]]:
     return plan
 
 
-def start_floor(py: str, port: int, plan: str) -> tuple[subprocess.Popen[str], float]:
+def start_floor(py: str, port: int, plan: str,
+                mqtt_port: int | None) -> tuple[subprocess.Popen[str], float]:
     t0 = time.monotonic()
+    extra = [str(mqtt_port)] if mqtt_port is not None else []
     p = subprocess.Popen([py, str(REPO / "benchmarks/floor_poll.py"), "127.0.0.1", str(port),
-                          "0.5", plan], stdout=subprocess.PIPE, text=True)
+                          "0.5", plan, *extra], stdout=subprocess.PIPE, text=True)
     assert p.stdout is not None
     p.stdout.readline()
     return p, time.monotonic() - t0
@@ -108,6 +115,41 @@ def stop(p: subprocess.Popen) -> None:
     p.wait(timeout=20)
 
 
+def measure(py: str, cfg: Path, plan: str, sock: socket.socket, path: str, port: int,
+            mqtt_port: int | None, args: argparse.Namespace) -> dict[str, object]:
+    """One configuration: start-ups taking turns, then both side by side for the window."""
+    floor_starts, ctl_starts = [], []
+    for _ in range(args.starts):  # taking turns, so a load spike hits both
+        p, t = start_floor(py, port, plan, mqtt_port)
+        floor_starts.append(t)
+        stop(p)
+        c, t = start_controller(py, cfg, sock, path)
+        ctl_starts.append(t)
+        stop(c)
+    floor, _ = start_floor(py, port, plan, mqtt_port)
+    ctl, _ = start_controller(py, cfg, sock, path)
+    time.sleep(3.0)  # let both settle
+    c0, f0, w0 = cpu_s(ctl.pid), cpu_s(floor.pid), time.monotonic()
+    time.sleep(args.seconds)
+    c1, f1, w1 = cpu_s(ctl.pid), cpu_s(floor.pid), time.monotonic()
+    ctl_mem, floor_mem = mem_kib(ctl.pid), mem_kib(floor.pid)
+    for p in (ctl, floor):
+        stop(p)
+    wall = w1 - w0
+    res: dict[str, Any] = {
+        "window_s": round(wall, 1),
+        "controller": {"startup_s_median": statistics.median(ctl_starts),
+                       "startup_s_all": ctl_starts, "cpu_pct": 100 * (c1 - c0) / wall,
+                       **ctl_mem},
+        "floor": {"startup_s_median": statistics.median(floor_starts),
+                  "startup_s_all": floor_starts, "cpu_pct": 100 * (f1 - f0) / wall,
+                  **floor_mem},
+    }
+    res["ratio"] = {k: round(res["controller"][k] / res["floor"][k], 2)
+                    for k in ("startup_s_median", "VmRSS", "Pss", "VmHWM")}
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=30.0)
@@ -121,50 +163,39 @@ def main() -> int:
         port = s.getsockname()[1]
     sim = subprocess.Popen([sys.executable, "-m", "guidelube.cli", "sim", "--port", str(port),
                             "--json"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    assert sim.stdout is not None
-    sim.stdout.readline()
-    data = sim_controller_data(tmp, port, controller={"poll_period_s": 0.5})  # the default
-    cfg = tmp / "controller.toml"
-    cfg.write_text(toml_dumps(data))
-    plan = json.dumps(read_plan(cfg))
+    broker = Broker(tmp / "broker")
     path = str(tmp / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
-    floor_starts, ctl_starts = [], []
-    for _ in range(args.starts):  # taking turns, so a load spike hits both
-        p, t = start_floor(py, port, plan)
-        floor_starts.append(t)
-        stop(p)
-        c, t = start_controller(py, cfg, sock, path)
-        ctl_starts.append(t)
-        stop(c)
-    floor, _ = start_floor(py, port, plan)
-    ctl, _ = start_controller(py, cfg, sock, path)
-    time.sleep(3.0)  # let both settle
-    c0, f0, w0 = cpu_s(ctl.pid), cpu_s(floor.pid), time.monotonic()
-    time.sleep(args.seconds)
-    c1, f1, w1 = cpu_s(ctl.pid), cpu_s(floor.pid), time.monotonic()
-    ctl_mem, floor_mem = mem_kib(ctl.pid), mem_kib(floor.pid)
-    for p in (ctl, floor, sim):
-        stop(p)
-    sock.close()
-    wall = w1 - w0
-    res = {
+    res: dict[str, Any] = {
         "python": platform.python_version(),
         "interpreter": py,
         "machine": platform.machine(),
-        "load_average": os.getloadavg(),
-        "window_s": round(wall, 1),
-        "requests_per_poll": len(json.loads(plan)),
-        "controller": {"startup_s_median": statistics.median(ctl_starts),
-                       "startup_s_all": ctl_starts, "cpu_pct": 100 * (c1 - c0) / wall,
-                       **ctl_mem},
-        "floor": {"startup_s_median": statistics.median(floor_starts),
-                  "startup_s_all": floor_starts, "cpu_pct": 100 * (f1 - f0) / wall,
-                  **floor_mem},
+        "load_average_before": os.getloadavg(),
     }
-    res["ratio"] = {k: round(res["controller"][k] / res["floor"][k], 2)
-                    for k in ("startup_s_median", "VmRSS", "Pss", "VmHWM")}
+    try:
+        assert sim.stdout is not None
+        sim.stdout.readline()
+        broker.start()
+        configs: dict[str, dict[str, Any]] = {
+            "no_mqtt": {},
+            "mqtt": {"mqtt": {"host": "127.0.0.1", "port": broker.port}},
+        }
+        for name, extra in configs.items():
+            # the default poll period; the controller's own telemetry period
+            data = sim_controller_data(tmp / name, port, controller={"poll_period_s": 0.5},
+                                       **extra)
+            cfg = tmp / name / "controller.toml"
+            cfg.write_text(toml_dumps(data))
+            plan = json.dumps(read_plan(cfg))
+            res["requests_per_poll"] = len(json.loads(plan))
+            res[name] = measure(py, cfg, plan, sock, path, port,
+                                broker.port if "mqtt" in extra else None, args)
+    finally:
+        sock.close()
+        broker.stop()
+        stop(sim)
+    res["load_average_after"] = os.getloadavg()
     print(json.dumps(res, indent=2))
     return 0
 

@@ -2,15 +2,19 @@
 holds an MQTT client can be. pymodbus's sync client and paho-mqtt (the controller's own
 I/O libraries), no config validation, no models, no state: it sends the same read
 requests per poll as the controller (the plan is given as JSON by controller_bench.py),
-every PERIOD seconds, and prints "ready" once connected.
+every PERIOD seconds, and prints "ready" once connected. With MQTT_PORT, its paho client
+connects to that broker on HOST (its network loop on its own thread, as the controller's
+link runs) and "ready" waits for the broker's CONNACK too; without, the client is held,
+not connected.
 
-    python benchmarks/floor_poll.py HOST PORT PERIOD PLAN_JSON
+    python benchmarks/floor_poll.py HOST PORT PERIOD PLAN_JSON [MQTT_PORT]
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 
 import paho.mqtt.client as mqtt
@@ -22,7 +26,14 @@ def main() -> int:
     blocks = json.loads(plan)
     client = ModbusTcpClient(host, port=port, timeout=1.0)
     client.connect()
-    mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="floor")  # held, not connected
+    mqttc = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id="floor",
+                        protocol=mqtt.MQTTv5)  # the controller link's default
+    if len(sys.argv) > 5:
+        connected = threading.Event()
+        mqttc.on_connect = lambda *a: connected.set()
+        mqttc.connect(host, int(sys.argv[5]))
+        mqttc.loop_start()
+        connected.wait(10.0)
     read = {
         "coil": client.read_coils,
         "discrete_input": client.read_discrete_inputs,
