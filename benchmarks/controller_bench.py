@@ -12,7 +12,8 @@ their own on loopback, started here with its own config on a free port, as the t
 wheel (no guidelube-tools, no dev tools), made on first use with the versions of
 deploy/constraints.txt. Without it, the current interpreter's install is measured.
 
-Start-up: spawn -> READY=1 on $NOTIFY_SOCKET (controller) or the "ready" line (floor).
+Start-up: spawn -> READY=1 on $NOTIFY_SOCKET (controller) or the "ready" line (floor), wall
+time and the CPU time (user + system) the process used up to then.
 Memory: VmRSS and VmHWM from /proc/PID/status, Pss from /proc/PID/smaps_rollup, after the
 window. CPU: utime + stime from /proc/PID/stat over the window, % of one core.
 """
@@ -119,11 +120,16 @@ def measure(py: str, cfg: Path, plan: str, sock: socket.socket, path: str, port:
             mqtt_port: int | None, args: argparse.Namespace) -> dict[str, object]:
     """One configuration: start-ups taking turns, then both side by side for the window."""
     floor_starts, ctl_starts = [], []
+    # CPU time (user + system) spent up to ready: less at the mercy of a loaded box than the
+    # wall time (a process waiting for a core does not count)
+    floor_cpu, ctl_cpu = [], []
     for _ in range(args.starts):  # taking turns, so a load spike hits both
         p, t = start_floor(py, port, plan, mqtt_port)
+        floor_cpu.append(cpu_s(p.pid))
         floor_starts.append(t)
         stop(p)
         c, t = start_controller(py, cfg, sock, path)
+        ctl_cpu.append(cpu_s(c.pid))
         ctl_starts.append(t)
         stop(c)
     floor, _ = start_floor(py, port, plan, mqtt_port)
@@ -139,14 +145,19 @@ def measure(py: str, cfg: Path, plan: str, sock: socket.socket, path: str, port:
     res: dict[str, Any] = {
         "window_s": round(wall, 1),
         "controller": {"startup_s_median": statistics.median(ctl_starts),
-                       "startup_s_all": ctl_starts, "cpu_pct": 100 * (c1 - c0) / wall,
+                       "startup_s_all": ctl_starts,
+                       "startup_cpu_s_median": statistics.median(ctl_cpu),
+                       "cpu_pct": 100 * (c1 - c0) / wall,
                        **ctl_mem},
         "floor": {"startup_s_median": statistics.median(floor_starts),
-                  "startup_s_all": floor_starts, "cpu_pct": 100 * (f1 - f0) / wall,
+                  "startup_s_all": floor_starts,
+                  "startup_cpu_s_median": statistics.median(floor_cpu),
+                  "cpu_pct": 100 * (f1 - f0) / wall,
                   **floor_mem},
     }
     res["ratio"] = {k: round(res["controller"][k] / res["floor"][k], 2)
-                    for k in ("startup_s_median", "VmRSS", "Pss", "VmHWM")}
+                    for k in ("startup_s_median", "startup_cpu_s_median", "VmRSS", "Pss",
+                              "VmHWM")}
     return res
 
 
