@@ -80,7 +80,8 @@ class EnvelopeRejected(InputRefused):
 
 
 class Manifest(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # defer_build: built at the first model update, not when a box with a trust store starts
+    model_config = ConfigDict(extra="forbid", frozen=True, defer_build=True)
 
     model_id: str = Field(min_length=1, max_length=128)
     role: Literal["friction", "current"]

@@ -38,8 +38,10 @@ class CommandRefused(InputRefused):
 
 # -- what each command carries ---------------------------------------------------------------
 class _Cmd(BaseModel):
-    # strict: "625" or true is not a spindle speed; a command is typed by its sender
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+    # strict: "625" or true is not a spindle speed; a command is typed by its sender.
+    # defer_build: a command's validator is built when the first such command arrives, not
+    # at start-up (a box without MQTT or web page may never get one)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, defer_build=True)
 
     # optional: when given it must name this machine (a command misrouted by a bridge or a
     # misconfigured tool is refused rather than applied to the wrong lathe)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -148,6 +149,25 @@ class MembershipFunction(_Strict):
         return self
 
 
+def _peak(mf_type: str, params: Sequence[float], points: Sequence[float],
+          enough: float) -> float:
+    """max() of the MF over the points, as max() takes it, but stopping once it reaches
+    `enough`: max never decreases, so whether it ends below `enough` is the same, and below
+    it the whole list was seen (the value in the error message is max's). Half the points
+    on average (an MF peaks inside its range): the check runs for every model loaded."""
+    from guidelube.fis.membership import SCALAR_FUNCTIONS
+
+    f = SCALAR_FUNCTIONS[mf_type]  # membership_scalar's function, looked up once
+    peak = f(points[0], *params)
+    for x in points[1:]:
+        if peak >= enough:
+            break
+        value = f(x, *params)
+        if value > peak:
+            peak = value
+    return peak
+
+
 class InputVariable(_Strict):
     """One model input: its name (with unit suffix), unit, trained range and MFs."""
 
@@ -168,16 +188,14 @@ class InputVariable(_Strict):
         # A MF that is zero over the whole range can never fire: the file is broken
         # (often a MF in the wrong unit). Checked on a fine grid plus the MF's own
         # landmarks, so a narrow triangle between grid points is not missed.
-        from guidelube.fis.membership import membership_scalar
-
         lo, hi = self.range
         dup = _first_duplicate([mf.name for mf in self.mfs])
         if dup is not None:
             raise ValueError(f"mfs[{dup}].name: duplicate MF name {self.mfs[dup].name!r}")
+        grid = [lo + (hi - lo) * k / 512 for k in range(513)]
         for j, mf in enumerate(self.mfs):
-            points = [lo + (hi - lo) * k / 512 for k in range(513)]
-            points += [p for p in mf.params if lo <= p <= hi]
-            peak = max(membership_scalar(mf.type, mf.params, x) for x in points)
+            points = grid + [p for p in mf.params if lo <= p <= hi]
+            peak = _peak(mf.type, mf.params, points, LIVE_MEMBERSHIP)
             if peak < LIVE_MEMBERSHIP:
                 raise ValueError(
                     f"mfs[{j}]: {mf.type} {mf.name!r} is zero everywhere on the range "
