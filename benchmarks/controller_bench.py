@@ -88,10 +88,12 @@ def read_plan(cfg_path: Path) -> list[dict[str, object]]:
     return plan
 
 
-def start_floor(py: str, port: int, plan: str,
-                mqtt_port: int | None) -> tuple[subprocess.Popen[str], float]:
+def start_floor(py: str, port: int, plan: str, mqtt_port: int | None,
+                config: Path | None = None) -> tuple[subprocess.Popen[str], float]:
     t0 = time.monotonic()
     extra = [str(mqtt_port)] if mqtt_port is not None else []
+    if config is not None:
+        extra += ["--config", str(config)]
     p = subprocess.Popen([py, str(REPO / "benchmarks/floor_poll.py"), "127.0.0.1", str(port),
                           "0.5", plan, *extra], stdout=subprocess.PIPE, text=True)
     assert p.stdout is not None
@@ -123,23 +125,29 @@ def measure(py: str, cfg: Path, plan: str, sock: socket.socket, path: str, port:
     # CPU time (user + system) spent up to ready: less at the mercy of a loaded box than the
     # wall time (a process waiting for a core does not count)
     floor_cpu, ctl_cpu = [], []
-    for _ in range(args.starts):  # taking turns, so a load spike hits both
+    pyd_starts, pyd_cpu = [], []
+    for _ in range(args.starts):  # taking turns, so a load spike hits all
         p, t = start_floor(py, port, plan, mqtt_port)
         floor_cpu.append(cpu_s(p.pid))
         floor_starts.append(t)
+        stop(p)
+        p, t = start_floor(py, port, plan, mqtt_port, cfg)
+        pyd_cpu.append(cpu_s(p.pid))
+        pyd_starts.append(t)
         stop(p)
         c, t = start_controller(py, cfg, sock, path)
         ctl_cpu.append(cpu_s(c.pid))
         ctl_starts.append(t)
         stop(c)
     floor, _ = start_floor(py, port, plan, mqtt_port)
+    pyd, _ = start_floor(py, port, plan, mqtt_port, cfg)
     ctl, _ = start_controller(py, cfg, sock, path)
-    time.sleep(3.0)  # let both settle
-    c0, f0, w0 = cpu_s(ctl.pid), cpu_s(floor.pid), time.monotonic()
+    time.sleep(3.0)  # let them settle
+    c0, f0, p0, w0 = cpu_s(ctl.pid), cpu_s(floor.pid), cpu_s(pyd.pid), time.monotonic()
     time.sleep(args.seconds)
-    c1, f1, w1 = cpu_s(ctl.pid), cpu_s(floor.pid), time.monotonic()
-    ctl_mem, floor_mem = mem_kib(ctl.pid), mem_kib(floor.pid)
-    for p in (ctl, floor):
+    c1, f1, p1, w1 = cpu_s(ctl.pid), cpu_s(floor.pid), cpu_s(pyd.pid), time.monotonic()
+    ctl_mem, floor_mem, pyd_mem = mem_kib(ctl.pid), mem_kib(floor.pid), mem_kib(pyd.pid)
+    for p in (ctl, floor, pyd):
         stop(p)
     wall = w1 - w0
     res: dict[str, Any] = {
@@ -155,6 +163,12 @@ def measure(py: str, cfg: Path, plan: str, sock: socket.socket, path: str, port:
                   "cpu_pct": 100 * (f1 - f0) / wall,
                   **floor_mem},
     }
+    # the floor that also validates the config with pydantic (floor_poll.py --config): the
+    # part of the controller's footprint that its validator takes
+    res["floor_with_config"] = {"startup_s_median": statistics.median(pyd_starts),
+                                "startup_s_all": pyd_starts,
+                                "startup_cpu_s_median": statistics.median(pyd_cpu),
+                                "cpu_pct": 100 * (p1 - p0) / wall, **pyd_mem}
     res["ratio"] = {k: round(res["controller"][k] / res["floor"][k], 2)
                     for k in ("startup_s_median", "startup_cpu_s_median", "VmRSS", "Pss",
                               "VmHWM")}

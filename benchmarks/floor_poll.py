@@ -7,12 +7,19 @@ connects to that broker on HOST (its network loop on its own thread, as the cont
 link runs) and "ready" waits for the broker's CONNACK too; without, the client is held,
 not connected.
 
-    python benchmarks/floor_poll.py HOST PORT PERIOD PLAN_JSON [MQTT_PORT]
+    python benchmarks/floor_poll.py HOST PORT PERIOD PLAN_JSON [MQTT_PORT] [--config FILE]
+
+--config FILE: before connecting, also validate the controller's config file the way the
+controller does (guidelube.config.load_config: pydantic, which DESIGN.md makes the edge
+runtime's validator, with the controller's settings: no plugin scan, importlib.metadata
+deferred). Not a floor any more: the share of the controller's footprint that pydantic
+and its config validation take, measured beside it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -22,6 +29,19 @@ from pymodbus.client import ModbusTcpClient
 
 
 def main() -> int:
+    argv = sys.argv[1:]
+    if "--config" in argv:
+        i = argv.index("--config")
+        config = argv[i + 1]
+        del argv[i:i + 2]
+        os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
+        from guidelube.lazy import defer_import
+
+        defer_import("importlib.metadata", functions=("entry_points",))
+        from guidelube.config import load_config
+
+        load_config(config)
+    sys.argv[1:] = argv
     host, port, period, plan = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
     blocks = json.loads(plan)
     client = ModbusTcpClient(host, port=port, timeout=1.0)
