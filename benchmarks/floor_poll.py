@@ -35,9 +35,12 @@ def main() -> int:
         config = argv[i + 1]
         del argv[i:i + 2]
         os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
-        from guidelube.lazy import defer_import
-
-        defer_import("importlib.metadata", functions=("entry_points",))
+        try:
+            from guidelube.lazy import defer_import
+        except ImportError:  # a guidelube from before it (a before/after comparison)
+            pass
+        else:
+            defer_import("importlib.metadata", functions=("entry_points",))
         from guidelube.config import load_config
 
         load_config(config)
