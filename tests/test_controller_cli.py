@@ -57,7 +57,9 @@ def ran(tmp_path_factory):
                 "commands": sorted(m for m in sys.modules if m.startswith("guidelube.commands.")),
                 "metadata": type(sys.modules.get("importlib.metadata")).__name__,
                 "stdlib": sorted(m for m in sys.modules if m in {RARELY_USED!r}),
-                "sources": sorted(k for k in linecache.cache if "guidelube" in k),
+                # a traceback logged during the run would put its files there: only the
+                # config modules' sources are looked for
+                "sources": sorted(k for k in linecache.cache if "/guidelube/config/" in k),
             }}))
             sys.exit(rc)
         """)
@@ -101,7 +103,7 @@ def test_controller_process_does_not_load_importlib_metadata(ran):
     assert loaded["stdlib"] == []
 
 
-def test_controller_process_reads_no_source_of_its_own_modules(ran):
+def test_controller_process_reads_no_source_of_its_config_modules(ran):
     # the config fields' docstrings are read for the JSON schema only, not at import
     # (pydantic's use_attribute_docstrings parsed every config class's source)
     assert _loaded(ran[2])["sources"] == []
