@@ -205,9 +205,9 @@ class _Problem:
         self.yy = (weights * y * y).sum(axis=1)  # y is (F, N): centred per fold
         # A^T W A as (sqrt(W) A)^T (sqrt(W) A): one operand twice, which BLAS does in half
         # the time of two (the row weights are 0 and 1 in the CV, all 1 in a plain fit)
-        self.sw = np.sqrt(weights)
-        self.swy = self.sw * y
         self.unit = bool(np.all(weights == 1.0))  # a plain fit: no weighting to apply
+        self.sw = weights if self.unit else np.sqrt(weights)
+        self.swy = y if self.unit else self.sw * y
         per_fire = weights.shape[0] * (st.n_rules + 1 + sum(st.counts)) * 8
         self.keep_firing = self.single or z.shape[0] * per_fire <= FIRING_CACHE_BYTES
 
