@@ -159,19 +159,21 @@ def test_batched_folds_train_as_each_fold_would_alone() -> None:
 
 @pytest.mark.parametrize("keep_firing", [True, False])
 def test_data_in_many_chunks_train_as_in_one(monkeypatch, keep_firing) -> None:  # type: ignore[no-untyped-def]
-    # chunking (large data), with and without the firing kept between passes, and folds
-    # that move at different iterations (the in-place merge and the partial Jacobians) give
-    # the one-chunk result, trace and all
+    # chunking (large data) gives the one-chunk result, trace and all: a plain fit keeping
+    # its firing between passes, and (not kept) folds that move at different iterations
+    # (the in-place merge and the partial Jacobians)
     rng = np.random.default_rng(3)
     x = rng.uniform(0, 1, (3000, 3))
     y = 10 * np.sin(3 * x[:, 0]) + 5 * x[:, 1] ** 2 + 3 * x[:, 2] + rng.normal(0, 0.3, 3000)
     init = genfis_grid(x, [3, 2, 2], "gbellmf", 1)
     masks = np.stack([x[:, 0] < 0.6, x[:, 1] > 0.3, np.ones(3000, dtype=bool)]).astype(float)
+    if keep_firing:
+        masks = masks[2:]  # the firing is kept for a plain fit only
 
     def run():  # type: ignore[no-untyped-def]
         trace: list[np.ndarray] = []
         res = lm.train_batch([init.copy() for _ in masks], x, y, masks, 6,
-                             ridge=np.array([1e-6, 1e-4, 1e-2]), trace=trace)
+                             ridge=np.array([1e-6, 1e-4, 1e-2])[-len(masks):], trace=trace)
         assert res is not None
         return res, trace
 
@@ -185,6 +187,40 @@ def test_data_in_many_chunks_train_as_in_one(monkeypatch, keep_firing) -> None: 
         assert np.allclose(a.model.predict(x), b.model.predict(x), rtol=1e-6, atol=1e-6)
     assert len(one_trace) == len(many_trace) == 6
     assert all(np.allclose(p, q, rtol=1e-6, atol=1e-6) for p, q in zip(one_trace, many_trace, strict=True))
+
+
+def test_a_search_split_into_small_batches_scores_as_one_batch(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # the folds x ridges batch is split under a memory bound; each fold trains alone, so the
+    # scores are those of one batch (parts that stop early are padded with their last)
+    from guidelube_tools.anfis import select as sel
+
+    x, y = friction()
+    group = [Candidate(init="grid", mf_type="gaussmf", order=1, ridge=r, mf_counts=(2, 2, 2))
+             for r in (1e-9, 1e-4, 1e-1)]
+    random, grouped = sel.make_folds(x, INPUTS, 8, 0)
+    one = sel.cross_validate(group, x, y, random, grouped, 10, 0)
+    monkeypatch.setattr(sel, "BATCH_BYTES", 1)  # one model a batch
+    parts = sel.cross_validate(group, x, y, random, grouped, 10, 0)
+    assert one is not None and parts is not None and len(one) == len(parts) == 15
+    for a, b in zip(one, parts, strict=True):
+        assert a.candidate == b.candidate
+        assert np.allclose(a.grouped.predicted, b.grouped.predicted, rtol=1e-9)
+        assert np.allclose(a.random.predicted, b.random.predicted, rtol=1e-9)
+
+
+def test_large_data_are_cross_validated_on_a_seeded_sample_and_trained_on_all(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import guidelube_tools.anfis.trainer as tr
+
+    monkeypatch.setattr(tr, "CV_MAX_ROWS", 40)
+    out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
+                                    target="FKZ_N", folds=4, cv_epochs=2, epochs=2))
+    assert any("seeded sample of 40 of the 48 rows" in n for n in out.notes)
+    assert out.metrics["train_rows"] == 48 and len(out.fis.training_domain.points) == 48
+    assert out.cv is not None and out.cv.random is not None and out.cv.random.actual.size == 40
+    x, y = friction()
+    xs, ys = tr.cv_sample(x, y, 0)
+    assert xs.shape == (40, 3) and np.array_equal(tr.cv_sample(x, y, 0)[1], ys)
+    assert all(any(np.array_equal(row, r) for r in x) for row in xs)
 
 
 def test_level_counts_say_right_too_low_and_too_high() -> None:
@@ -283,3 +319,20 @@ def test_batched_fuzzy_cmeans_finds_scikit_fuzzys_clusters() -> None:
         for part, u in zip(parts, ours, strict=True):
             _, ref, *_ = skfuzzy.cluster.cmeans(part.T, clusters, 2.0, error=1e-6, maxiter=500, seed=0)
             assert np.allclose(u, ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("mf_type", ["gbellmf", "gaussmf"])
+def test_lm_keeps_every_mf_live_on_its_range(mf_type) -> None:  # type: ignore[no-untyped-def]
+    # a narrow MF pushed off the range (seen at a million rows: peak 1e-24, a file the box
+    # refuses as dead) is pulled back until it reaches LIVE_PEAK at the range's edge
+    from guidelube_tools.anfis.mfs import LIVE_PEAK
+
+    if mf_type == "gbellmf":
+        params = np.array([[[0.01, 20.0, 1.4], [0.02, 3.0, -0.45], [0.3, 2.0, 0.5]]])
+    else:
+        params = np.array([[[0.01, 1.45], [0.02, -0.4], [0.3, 0.5]]])
+    lm.clamp(mf_type, params)
+    edge = np.clip(params[0, :, -1], 0.0, 1.0)  # the range's point nearest each centre
+    mu = lm.mf_eval(mf_type, edge, params)[0]  # (N=3 points, m=3 MFs): take the diagonal
+    assert np.all(np.diag(mu) >= LIVE_PEAK * (1 - 1e-9))
+    assert params[0, 2, -1] == 0.5  # a live MF is left where it is

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guidelube_tools.anfis.hybrid import TrainResult
-from guidelube_tools.anfis.mfs import MIN_BELL_SLOPE, MIN_WIDTH, FloatArray
+from guidelube_tools.anfis.mfs import MIN_BELL_SLOPE, MIN_WIDTH, FloatArray, keep_live
 from guidelube_tools.anfis.network import COVERED_FIRING, MIN_MEMBERSHIP, MIN_TOTAL_FIRING, Anfis
 
 DEFAULT_ITERATIONS = 10
@@ -46,8 +46,8 @@ MAX_BELL_SLOPE = 20.0
 CENTRE_MARGIN = 0.5
 # bytes of the largest per-chunk array (folds x rows x consequent parameters)
 CHUNK_BYTES = 8 * 2**20
-# data in several chunks: the firing strengths of an evaluation are kept for the Jacobian
-# of the same premise (the next pass when the step is accepted) up to this many bytes;
+# a plain fit of data in several chunks: the firing strengths of an evaluation are kept for
+# the Jacobian of the same premise (the next pass when the step is accepted) up to this;
 # two evaluations are alive at once (the current and the trial). 100,000 rows of a 27-rule
 # grid fit (30 MB: 15 % less CPU, peak memory 65 -> 144 MB); a million rows do not.
 FIRING_CACHE_BYTES = 32 * 2**20
@@ -90,6 +90,7 @@ def clamp(mf_type: str, params: FloatArray) -> None:
     if mf_type == "gbellmf":
         np.clip(params[..., 1], MIN_BELL_SLOPE, MAX_BELL_SLOPE, out=params[..., 1])
     np.clip(params[..., -1], -CENTRE_MARGIN, 1.0 + CENTRE_MARGIN, out=params[..., -1])
+    keep_live(mf_type, params)  # and never so far off the range that it cannot fire
 
 
 @dataclass
@@ -194,22 +195,31 @@ class _Problem:
         self.stop = should_stop
         self.n_train = weights.sum(axis=1)
         self.lam = np.maximum(ridge, 1e-12) * np.maximum(self.n_train, 1.0)
-        self.reg = _regressors(st, z)
+        self._reg: FloatArray | None = _regressors(st, z)  # per chunk below if chunked
         p = st.n_rules * st.k
         per_row = weights.shape[0] * max(p, 1) * 8 * 3
         self.rows = int(max(64, CHUNK_BYTES // per_row))
         self.single = z.shape[0] <= self.rows
+        if not self.single:
+            self._reg = None  # made per chunk: at a million rows it was 32 MB held throughout
         # more consequents than rows (the source's [4 3 4] first-order grid: 192 for 48):
         # solve in row space, K = A A^T (N x N), instead of P x P normal equations
         self.dual = self.single and p > z.shape[0]
-        self.yy = (weights * y * y).sum(axis=1)  # y is (F, N): centred per fold
+        self.yy = np.einsum("fn,fn,fn->f", weights, y, y)  # y is (F, N): centred per fold
         # A^T W A as (sqrt(W) A)^T (sqrt(W) A): one operand twice, which BLAS does in half
         # the time of two (the row weights are 0 and 1 in the CV, all 1 in a plain fit)
         self.unit = bool(np.all(weights == 1.0))  # a plain fit: no weighting to apply
         self.sw = weights if self.unit else np.sqrt(weights)
         self.swy = y if self.unit else self.sw * y
         per_fire = weights.shape[0] * (st.n_rules + 1 + sum(st.counts)) * 8
-        self.keep_firing = self.single or z.shape[0] * per_fire <= FIRING_CACHE_BYTES
+        # a batch of folds keeps its firing only when one chunk holds it: the CV's memory
+        # stays that of its chunks, while a plain fit may keep up to FIRING_CACHE_BYTES
+        self.keep_firing = self.single or (
+            weights.shape[0] == 1 and z.shape[0] * per_fire <= FIRING_CACHE_BYTES)
+
+    def reg(self, s: int, e: int) -> FloatArray:
+        """The regressors [z, 1] (first order) or [1] of rows s:e."""
+        return self._reg[s:e] if self._reg is not None else _regressors(self.st, self.z[s:e])
 
     def chunks(self) -> list[tuple[int, int]]:
         n = self.z.shape[0]
@@ -228,7 +238,7 @@ class _Problem:
             if self.stop():
                 return None
             w, total, mus = _firing(self.st, self.z[s:e], theta)
-            a, wbar = _design(w, total, self.reg[s:e])
+            a, wbar = _design(w, total, self.reg(s, e))
             aw = a if self.unit else a * self.sw[:, s:e, None]
             gram += np.matmul(aw.transpose(0, 2, 1), aw)
             rhs += np.einsum("fnp,fn->fp", aw, self.swy[:, s:e])
@@ -252,7 +262,7 @@ class _Problem:
         if self.stop():
             return None
         w, total, mus = _firing(self.st, self.z, theta)
-        a, wbar = _design(w, total, self.reg)
+        a, wbar = _design(w, total, self.reg(0, self.z.shape[0]))
         aw = a * self.wt[:, :, None]
         n = self.z.shape[0]
         kern = np.matmul(aw, aw.transpose(0, 2, 1))
@@ -277,7 +287,7 @@ class _Problem:
             else:
                 w, total, _ = ev.fired[i] if ev.fired is not None else _firing(st, self.z[s:e], ev.theta)
                 wbar = w / np.maximum(total, MIN_TOTAL_FIRING)[..., None]
-            rule_out = np.matmul(self.reg[None, s:e], cons.transpose(0, 2, 1))  # (F, n, R)
+            rule_out = np.matmul(self.reg(s, e)[None], cons.transpose(0, 2, 1))  # (F, n, R)
             out[:, s:e] = (wbar * rule_out).sum(axis=-1)
         return out
 
@@ -303,7 +313,7 @@ class _Problem:
                 return None
             z = self.z[s:e]
             w, total, mus = ev.fired[i] if ev.fired is not None else _firing(st, z, ev.theta)
-            reg = self.reg[s:e]
+            reg = self.reg(s, e)
             a, wbar = ev.design[i] if ev.design is not None else _design(w, total, reg)
             f = np.matmul(reg[None], cons.transpose(0, 2, 1))  # (F, n, R): each rule's output
             out = (wbar * f).sum(axis=-1)
@@ -382,7 +392,9 @@ def train_batch(
     base = models[0]
     f_count = len(models)
     stop = should_stop or (lambda: False)
-    w = np.ones((f_count, x.shape[0])) if weights is None else np.asarray(weights, dtype=np.float64)
+    # no weights: a read-only view of ones, not a copy (8 MB at a million rows)
+    w = (np.broadcast_to(1.0, (f_count, x.shape[0])) if weights is None
+         else np.asarray(weights, dtype=np.float64))
     z = base.normalise(np.asarray(x, dtype=np.float64))
     y = np.asarray(y, dtype=np.float64)
     y_mean = (w * y[None, :]).sum(axis=1) / np.maximum(w.sum(axis=1), 1.0)

@@ -84,8 +84,26 @@ MF_GRAD: dict[str, Callable[[FloatArray, FloatArray, FloatArray], FloatArray]] =
 }
 
 
+# A tuned MF keeps at least this membership somewhere on its input's range: the FIS file
+# refuses one below guidelube.fis.model.LIVE_MEMBERSHIP (1e-6) as dead. Gradient steps on
+# large data pushed a narrow bell's centre off the range (peak 1e-24 at a million rows).
+LIVE_PEAK = 1e-3
+
+
+def keep_live(mf_type: str, params: FloatArray) -> None:
+    """Move each MF's centre (last parameter; widths already clamped) no further from the
+    normalised range [0, 1] than where its membership at the range's edge is LIVE_PEAK,
+    in place; params (..., m, p)."""
+    if mf_type == "gbellmf":
+        reach = params[..., 0] * (1.0 / LIVE_PEAK - 1.0) ** (1.0 / (2.0 * params[..., 1]))
+    else:
+        reach = params[..., 0] * math.sqrt(2.0 * math.log(1.0 / LIVE_PEAK))
+    np.clip(params[..., -1], -reach, 1.0 + reach, out=params[..., -1])
+
+
 def clamp_params(mf_type: str, params: FloatArray) -> None:
-    """Keep tuned parameters inside the region where the MF is a proper bump (in place)."""
+    """Keep tuned parameters inside the region where the MF is a proper bump (in place).
+    MATLAB's rule (the faithful replay) keeps no more than that: see keep_live for LM."""
     if mf_type == "gbellmf":
         np.maximum(params[:, 0], MIN_WIDTH, out=params[:, 0])
         np.maximum(params[:, 1], MIN_BELL_SLOPE, out=params[:, 1])

@@ -94,7 +94,9 @@ class Anfis:
         )
 
     def normalise(self, x_raw: FloatArray) -> FloatArray:
-        return (x_raw - self.lo[None, :]) / self.span[None, :]
+        z = x_raw - self.lo[None, :]
+        z /= self.span[None, :]  # in place: one copy of the data, not two
+        return z
 
     def regressors(self, z: FloatArray) -> FloatArray:
         """[z_1 .. z_n, 1] (first order) or [1] (zero order) per row."""

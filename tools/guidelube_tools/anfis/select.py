@@ -238,6 +238,18 @@ def renormalised(model: Anfis, lo: FloatArray, span: FloatArray) -> Anfis:
                  order=model.order, lo=lo.copy(), span=span.copy())
 
 
+# bytes of one LM batch's per-model arrays (normal equations, Jacobian products, chunked
+# design): the batch of a group's folds x ridges is split to stay under it
+BATCH_BYTES = 24 * 2**20
+
+
+def _model_bytes(model: Anfis, rows: int) -> int:
+    p = model.n_consequent_params
+    q = int(sum(t.size for t in model.premise))
+    dual = min(p, rows)  # more consequents than rows: the kernel is rows x rows
+    return 8 * (6 * dual * dual + 4 * q * q + 3 * p * q + 4 * rows)
+
+
 def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds: list[Fold],
                      epochs: int, seed: int, optimiser: str,
                      should_stop: Callable[[], bool] | None = None,
@@ -263,12 +275,23 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
         weights = np.stack([f.train.astype(np.float64) for f in folds])
         g = len(group)
         ridges = np.repeat([c.ridge for c in group], len(folds))
-        trace: list[FloatArray] = []
-        results = lm.train_batch(inits * g, x, y, np.tile(weights, (g, 1)), epochs,
-                                 ridge=ridges, trace=trace, should_stop=should_stop,
-                                 keep_models=False)
-        if results is None or any(r.interrupted for r in results):
-            return None
+        models, all_weights = inits * g, np.tile(weights, (g, 1))
+        # the batch in parts of a bounded size (each fold trains alone anyway): on large
+        # data or big grids one batch's normal equations alone were hundreds of MB
+        step = max(1, BATCH_BYTES // _model_bytes(inits[0], x.shape[0]))
+        parts: list[list[FloatArray]] = []
+        for s in range(0, len(models), step):
+            part_trace: list[FloatArray] = []
+            results = lm.train_batch(models[s:s + step], x, y, all_weights[s:s + step], epochs,
+                                     ridge=ridges[s:s + step], trace=part_trace,
+                                     should_stop=should_stop, keep_models=False)
+            if results is None or any(r.interrupted for r in results):
+                return None
+            parts.append(part_trace)
+        # a part whose folds all stopped early ends its trace early; a stopped fold's
+        # predictions no longer change, as in one batch
+        length = max(len(p) for p in parts)
+        trace = [np.concatenate([p[min(k, len(p) - 1)] for p in parts]) for k in range(length)]
         out = []
         for j, cand in enumerate(group):
             part = [t[j * len(folds):(j + 1) * len(folds)] for t in trace]

@@ -222,6 +222,19 @@ def created_time() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(stamp))
 
 
+def release_free_memory() -> None:
+    """Give the heap's free pages back to the system (glibc's malloc_trim) between the
+    stages of a training: numpy's freed arrays otherwise stay in the heap and the next
+    stage's peak lands on top of them (a million rows: 60 MB held after the search).
+    Without glibc, nothing."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def run_training(opt: TrainOptions, progress: Progress | None = None,
                  should_stop: Callable[[], bool] | None = None) -> TrainOutcome:
     validate_options(opt)
@@ -244,7 +257,11 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     if data.x.shape[0] >= 4:
         prog.stage("cross-validating set-ups" if len(candidates) > 1 else "cross-validating",
                    len(search))
-        selection = select(search, data.x, data.y, folds=folds, epochs=cv_epochs,
+        cv_x, cv_y = cv_sample(data.x, data.y, opt.seed)
+        if cv_x.shape[0] < data.x.shape[0]:
+            notes.append(f"cross-validated on a seeded sample of {cv_x.shape[0]:,} of the "
+                         f"{data.x.shape[0]:,} rows; the chosen set-up is trained on all")
+        selection = select(search, cv_x, cv_y, folds=folds, epochs=cv_epochs,
                            seed=opt.seed, names=names, optimiser=optimiser,
                            on_candidate=lambda k, s: prog.advance(), should_stop=should_stop)
         scores = selection.scores
@@ -268,6 +285,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     else:
         chosen = candidates[0]
         notes.append("fewer than 4 rows: no cross-validation")
+    release_free_memory()  # the search's arrays are gone: the fit starts from less
     prog.stage(f"training {chosen.label()}", epochs)
     check_xy = (check.x, check.y) if check is not None else None
     stop_now = should_stop if not interrupted else (lambda: False)
@@ -279,6 +297,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         if result.epochs_run == 0:
             raise Interrupted("interrupted before the first epoch; nothing written")
         notes.append(f"interrupted after {result.epochs_run} of {epochs} epochs")
+    release_free_memory()
     model = result.model
     pred = model.predict(data.x)
     err = pred - data.y
@@ -380,20 +399,65 @@ def validation_of(est: Estimate) -> dict[str, Any] | None:
             "residual_quantiles": est.quantiles()}
 
 
+# The search cross-validates on at most this many rows (a seeded sample of larger data):
+# its batched folds hold every fold's predictions on every row after each iteration, which
+# at a million rows would be gigabytes; 2,000 rows estimate the error of a set-up with at
+# most a few hundred parameters well. The chosen set-up is then trained on all the rows.
+CV_MAX_ROWS = 2_000
+
+
+def cv_sample(x: np.ndarray, y: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    if x.shape[0] <= CV_MAX_ROWS:
+        return x, y
+    pick = np.sort(np.random.default_rng(seed).choice(x.shape[0], CV_MAX_ROWS, replace=False))
+    return x[pick], y[pick]
+
+
 # the file carries at most this many conditions (guidelube.fis.model.MAX_DOMAIN_POINTS)
 DOMAIN_POINTS = 4096
 # larger data are rounded to this fraction of each input's span before deduplication
 DOMAIN_RESOLUTION = 1 / 64
 
 
+def _unique_rows(x: np.ndarray) -> np.ndarray:
+    """np.unique(x, axis=0) (sorted distinct rows) in about half its memory: one sort
+    order and one sorted copy (a million rows: +62 MB at the end of a training, now +30)."""
+    if x.shape[0] == 0:
+        return x.copy()
+    xs = x[np.lexsort(x.T[::-1])]
+    keep = np.empty(xs.shape[0], dtype=bool)
+    keep[0] = True
+    np.any(xs[1:] != xs[:-1], axis=1, out=keep[1:])
+    return xs[keep]
+
+
+def _unique_rounded(x: np.ndarray, lo: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """The distinct rows of x rounded to lo + k * step, each row coded as one integer (k
+    is 0..64 per input), so large data cost a few vectors, not copies of x."""
+    base = int(round(1 / DOMAIN_RESOLUTION)) + 1
+    if base ** x.shape[1] >= 2**62:  # too many inputs for one integer code
+        return _unique_rows(lo + np.round((x - lo) / step) * step)
+    code = np.zeros(x.shape[0], dtype=np.int64)
+    for i in range(x.shape[1]):
+        code *= base
+        code += np.rint((x[:, i] - lo[i]) / step[i]).astype(np.int64)
+    keys = np.unique(code)
+    digits = np.empty((keys.size, x.shape[1]), dtype=np.int64)
+    for i in range(x.shape[1] - 1, -1, -1):
+        digits[:, i] = keys % base
+        keys //= base
+    return lo + digits * step
+
+
 def training_domain(x: np.ndarray, names: list[str]) -> dict[str, Any]:
     """The distinct input conditions trained on; for larger data a deduplicated subset
     rounded to 1/64 of each input's span (then a seeded sample if still too many)."""
-    points = np.unique(x, axis=0)
+    points = _unique_rows(x)
     if points.shape[0] > DOMAIN_POINTS:
+        del points
         lo = x.min(axis=0)
         step = np.where(x.max(axis=0) > lo, (x.max(axis=0) - lo) * DOMAIN_RESOLUTION, 1.0)
-        points = np.unique(lo + np.round((x - lo) / step) * step, axis=0)
+        points = _unique_rounded(x, lo, step)
         if points.shape[0] > DOMAIN_POINTS:
             pick = np.random.default_rng(0).choice(points.shape[0], DOMAIN_POINTS, replace=False)
             points = points[np.sort(pick)]
