@@ -336,3 +336,17 @@ def test_lm_keeps_every_mf_live_on_its_range(mf_type) -> None:  # type: ignore[n
     mu = lm.mf_eval(mf_type, edge, params)[0]  # (N=3 points, m=3 MFs): take the diagonal
     assert np.all(np.diag(mu) >= LIVE_PEAK * (1 - 1e-9))
     assert params[0, 2, -1] == 0.5  # a live MF is left where it is
+
+
+def test_training_domain_rows_are_numpys_distinct_rows_on_grid_and_continuous_data() -> None:
+    from guidelube_tools.anfis.trainer import _unique_rows
+
+    rng = np.random.default_rng(5)
+    grid = rng.integers(0, 4, (20_000, 3)) * np.array([250.0, 0.5, 0.1]) + [250, 0.5, 0.1]
+    assert np.array_equal(_unique_rows(grid), np.unique(grid, axis=0))
+    cont = rng.uniform(0, 1, (3000, 3))
+    assert np.array_equal(_unique_rows(cont), np.unique(cont, axis=0))
+    # continuous data beyond the file's 4096 points: rounded to 1/64 of each span
+    dom = training_domain(rng.uniform(0, 1, (50_000, 3)), ["a", "b", "c"])
+    pts = np.array(dom["points"])
+    assert len(pts) == 4096 and len(np.unique(pts, axis=0)) == 4096

@@ -188,20 +188,36 @@ class _Eval:
             self.design = None
 
 
+class _Normalised:
+    """The inputs in normalised coordinates, made chunk by chunk from the raw ones: a
+    chunked fit does not hold a normalised copy of its data (24 MB at a million rows)."""
+
+    def __init__(self, x: FloatArray, model: Anfis) -> None:
+        self.x, self.model = x, model
+        self.shape = x.shape
+
+    def __getitem__(self, rows: slice) -> FloatArray:
+        return self.model.normalise(self.x[rows])
+
+
 class _Problem:
-    def __init__(self, st: _Structure, z: FloatArray, y: FloatArray, weights: FloatArray,
-                 ridge: float | FloatArray, should_stop: Callable[[], bool]) -> None:
-        self.st, self.z, self.y, self.wt = st, z, y, weights
+    def __init__(self, st: _Structure, z: FloatArray | _Normalised, y: FloatArray,
+                 weights: FloatArray, ridge: float | FloatArray,
+                 should_stop: Callable[[], bool]) -> None:
+        self.st, self.y, self.wt = st, y, weights
+        self.z: FloatArray | _Normalised = z
         self.stop = should_stop
         self.n_train = weights.sum(axis=1)
         self.lam = np.maximum(ridge, 1e-12) * np.maximum(self.n_train, 1.0)
-        self._reg: FloatArray | None = _regressors(st, z)  # per chunk below if chunked
+        self._reg: FloatArray | None = None  # the regressors: held for one chunk only
         p = st.n_rules * st.k
         per_row = weights.shape[0] * max(p, 1) * 8 * 3
         self.rows = int(max(64, CHUNK_BYTES // per_row))
         self.single = z.shape[0] <= self.rows
-        if not self.single:
-            self._reg = None  # made per chunk: at a million rows it was 32 MB held throughout
+        if self.single and isinstance(z, _Normalised):
+            self.z = z[0:z.shape[0]]  # one chunk: normalised once
+        if self.single:
+            self._reg = _regressors(st, self.z[0:z.shape[0]])
         # more consequents than rows (the source's [4 3 4] first-order grid: 192 for 48):
         # solve in row space, K = A A^T (N x N), instead of P x P normal equations
         self.dual = self.single and p > z.shape[0]
@@ -395,7 +411,7 @@ def train_batch(
     # no weights: a read-only view of ones, not a copy (8 MB at a million rows)
     w = (np.broadcast_to(1.0, (f_count, x.shape[0])) if weights is None
          else np.asarray(weights, dtype=np.float64))
-    z = base.normalise(np.asarray(x, dtype=np.float64))
+    z = _Normalised(np.asarray(x, dtype=np.float64), base)
     y = np.asarray(y, dtype=np.float64)
     y_mean = (w * y[None, :]).sum(axis=1) / np.maximum(w.sum(axis=1), 1.0)
     # each fold's target centred on its own training mean (added back to the constants)

@@ -420,10 +420,28 @@ DOMAIN_RESOLUTION = 1 / 64
 
 
 def _unique_rows(x: np.ndarray) -> np.ndarray:
-    """np.unique(x, axis=0) (sorted distinct rows) in about half its memory: one sort
-    order and one sorted copy (a million rows: +62 MB at the end of a training, now +30)."""
+    """np.unique(x, axis=0) (sorted distinct rows) in a fraction of its memory: each row
+    coded as one integer from its columns' distinct values when they are few (grid data),
+    else one sort order and one sorted copy."""
     if x.shape[0] == 0:
         return x.copy()
+    values, codes = [], np.zeros(x.shape[0], dtype=np.int64)
+    total = 1
+    for i in range(x.shape[1]):
+        v, inverse = np.unique(x[:, i], return_inverse=True)
+        total *= v.size
+        if total > DOMAIN_POINTS * DOMAIN_POINTS or total >= 2**62:
+            break  # too many combinations for a code (continuous data): sort the rows
+        codes *= v.size
+        codes += inverse.reshape(-1)
+        values.append(v)
+    else:
+        keys = np.unique(codes)
+        out = np.empty((keys.size, x.shape[1]))
+        for i in range(x.shape[1] - 1, -1, -1):
+            out[:, i] = values[i][keys % values[i].size]
+            keys //= values[i].size
+        return out
     xs = x[np.lexsort(x.T[::-1])]
     keep = np.empty(xs.shape[0], dtype=bool)
     keep[0] = True
@@ -452,8 +470,10 @@ def _unique_rounded(x: np.ndarray, lo: np.ndarray, step: np.ndarray) -> np.ndarr
 def training_domain(x: np.ndarray, names: list[str]) -> dict[str, Any]:
     """The distinct input conditions trained on; for larger data a deduplicated subset
     rounded to 1/64 of each input's span (then a seeded sample if still too many)."""
-    points = _unique_rows(x)
-    if points.shape[0] > DOMAIN_POINTS:
+    # an input with more distinct values than the file holds: the rows have more too
+    many = any(np.unique(x[:, i]).size > DOMAIN_POINTS for i in range(x.shape[1]))
+    points = _unique_rows(x) if not many else None
+    if points is None or points.shape[0] > DOMAIN_POINTS:
         del points
         lo = x.min(axis=0)
         step = np.where(x.max(axis=0) > lo, (x.max(axis=0) - lo) * DOMAIN_RESOLUTION, 1.0)
