@@ -204,19 +204,21 @@ def test_ctrl_c_stops_training_and_writes_the_best_model_so_far(tmp_path: Path) 
     assert json.loads((rep / "metrics.json").read_text())["metrics"]["interrupted"] is True
 
 
-def test_default_train_loads_no_scipy_skfuzzy_or_matplotlib_and_runs_blas_single_threaded(tmp_path: Path) -> None:
+def test_default_train_loads_no_scipy_skfuzzy_matplotlib_or_edge_commands_and_runs_blas_single_threaded(tmp_path: Path) -> None:
     # presence is checked without importing (their imports were half of a default run's
     # CPU time); the BLAS thread count defaults to 1 before numpy loads, a caller's own wins
     probe = ("import os, sys\n"
              "from guidelube.cli import main\n"
              "rc = main(sys.argv[1:])\n"
              "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'skfuzzy', 'matplotlib'})\n"
-             "print(rc, heavy, os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))\n")
+             "edge = sorted(m for m in sys.modules if m.startswith('guidelube.commands.'))\n"
+             "print(rc, heavy, edge, os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))\n")
     args = [sys.executable, "-c", probe, "train", "--data", str(FRICTION), "--inputs", INPUTS,
             "--target", "FKZ_N", "--output", str(tmp_path / "m.json"), "--no-progress"]
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
     out = subprocess.run(args, env={**env, "OMP_NUM_THREADS": "2"}, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split("\n")[-2] == "0 [] 1 2"
+    # nor the box's command modules (`train` builds only the tools' commands)
+    assert out.stdout.split("\n")[-2] == "0 [] [] 1 2"
     assert load_fis(tmp_path / "m.json").validation is not None

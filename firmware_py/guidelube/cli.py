@@ -141,6 +141,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         # `guidelube -h run`, gets the whole tree as before)
         _defer_metadata()
         parser = build_parser(with_tools=False, modules=(RUN_MODULE,))
+    elif words[:1] == [first] and first in TOOL_COMMANDS:
+        # a workstation command (`guidelube train ...`): the tools' commands only, none of
+        # the box's modules (a tenth of a default 48-row training's CPU time)
+        parser = build_parser(with_tools=True, modules=())
     else:
         # `guidelube status` starts faster without the entry-point scan; --help lists all
         parser = build_parser(with_tools=first not in EDGE_COMMANDS)
