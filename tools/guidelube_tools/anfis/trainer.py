@@ -474,7 +474,6 @@ def training_domain(x: np.ndarray, names: list[str]) -> dict[str, Any]:
     many = any(np.unique(x[:, i]).size > DOMAIN_POINTS for i in range(x.shape[1]))
     points = _unique_rows(x) if not many else None
     if points is None or points.shape[0] > DOMAIN_POINTS:
-        del points
         lo = x.min(axis=0)
         step = np.where(x.max(axis=0) > lo, (x.max(axis=0) - lo) * DOMAIN_RESOLUTION, 1.0)
         points = _unique_rounded(x, lo, step)
