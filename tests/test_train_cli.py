@@ -204,14 +204,15 @@ def test_ctrl_c_stops_training_and_writes_the_best_model_so_far(tmp_path: Path) 
     assert json.loads((rep / "metrics.json").read_text())["metrics"]["interrupted"] is True
 
 
-def test_default_train_loads_no_scipy_skfuzzy_matplotlib_or_edge_commands_and_runs_blas_single_threaded(tmp_path: Path) -> None:
+def test_default_train_loads_no_scipy_skfuzzy_matplotlib_rich_or_other_commands_and_runs_blas_single_threaded(tmp_path: Path) -> None:
     # presence is checked without importing (their imports were half of a default run's
-    # CPU time); the BLAS thread count defaults to 1 before numpy loads, a caller's own wins
+    # CPU time); rich only for a live bar (a terminal); no other command's module; the
+    # BLAS thread count defaults to 1 before numpy loads, a caller's own wins
     probe = ("import os, sys\n"
              "from guidelube.cli import main\n"
              "rc = main(sys.argv[1:])\n"
-             "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'skfuzzy', 'matplotlib'})\n"
-             "edge = sorted(m for m in sys.modules if m.startswith('guidelube.commands.'))\n"
+             "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'skfuzzy', 'matplotlib', 'rich'})\n"
+             "edge = sorted(m for m in sys.modules if m.startswith(('guidelube.commands.', 'guidelube_tools.commands.')) and m != 'guidelube_tools.commands.train')\n"
              "print(rc, heavy, edge, os.environ.get('OPENBLAS_NUM_THREADS'), os.environ.get('OMP_NUM_THREADS'))\n")
     args = [sys.executable, "-c", probe, "train", "--data", str(FRICTION), "--inputs", INPUTS,
             "--target", "FKZ_N", "--output", str(tmp_path / "m.json"), "--no-progress"]
@@ -219,6 +220,41 @@ def test_default_train_loads_no_scipy_skfuzzy_matplotlib_or_edge_commands_and_ru
     out = subprocess.run(args, env={**env, "OMP_NUM_THREADS": "2"}, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    # nor the box's command modules (`train` builds only the tools' commands)
+    # nor the box's command modules nor the other tools' (`train` builds only its own)
     assert out.stdout.split("\n")[-2] == "0 [] [] 1 2"
     assert load_fis(tmp_path / "m.json").validation is not None
+
+
+def test_train_at_a_terminal_shows_rich_progress_and_writes_the_model(tmp_path: Path) -> None:
+    # stderr a terminal (a pty): the live bar (rich, imported for it alone) draws, the model
+    # is written as without it
+    import pty
+    import select as sel
+
+    out = tmp_path / "m.json"
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "guidelube.cli", "train", "--data", str(FRICTION),
+                             "--inputs", INPUTS, "--target", "FKZ_N", "--output", str(out),
+                             *[a for a in QUICK if a != "--no-progress"]],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=slave)
+    os.close(slave)
+    seen = b""
+    while True:
+        ready, _, _ = sel.select([master], [], [], 120)
+        if not ready:
+            proc.kill()
+            break
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:  # the child closed its end
+            break
+        if not chunk:
+            break
+        seen += chunk
+    stdout, _ = proc.communicate(timeout=120)
+    os.close(master)
+    assert proc.returncode == 0, seen[-2000:]
+    assert b"cross-validating" in seen and b"\x1b[" in seen  # rich's bar: text and escapes
+    assert b"guidelube:   " not in seen  # not the plain per-stage lines of a pipe
+    assert stdout.decode().startswith(f"wrote {out}")
+    assert load_fis(out).validation is not None

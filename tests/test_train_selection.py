@@ -171,7 +171,7 @@ def test_data_in_many_chunks_train_as_in_one(monkeypatch, keep_firing) -> None: 
         masks = masks[2:]  # the firing is kept for a plain fit only
 
     def run():  # type: ignore[no-untyped-def]
-        trace: list[np.ndarray] = []
+        trace: dict[int, np.ndarray] = {}
         res = lm.train_batch([init.copy() for _ in masks], x, y, masks, 6,
                              ridge=np.array([1e-6, 1e-4, 1e-2])[-len(masks):], trace=trace)
         assert res is not None
@@ -185,8 +185,8 @@ def test_data_in_many_chunks_train_as_in_one(monkeypatch, keep_firing) -> None: 
     for a, b in zip(one, many, strict=True):
         assert a.train_rmse == pytest.approx(b.train_rmse, rel=1e-6)  # sums in another order
         assert np.allclose(a.model.predict(x), b.model.predict(x), rtol=1e-6, atol=1e-6)
-    assert len(one_trace) == len(many_trace) == 6
-    assert all(np.allclose(p, q, rtol=1e-6, atol=1e-6) for p, q in zip(one_trace, many_trace, strict=True))
+    assert sorted(one_trace) == sorted(many_trace) == [1, 2, 3, 4, 5, 6]
+    assert all(np.allclose(one_trace[k], many_trace[k], rtol=1e-6, atol=1e-6) for k in one_trace)
 
 
 def test_a_search_split_into_small_batches_scores_as_one_batch(monkeypatch) -> None:  # type: ignore[no-untyped-def]
@@ -350,3 +350,119 @@ def test_training_domain_rows_are_numpys_distinct_rows_on_grid_and_continuous_da
     dom = training_domain(rng.uniform(0, 1, (50_000, 3)), ["a", "b", "c"])
     pts = np.array(dom["points"])
     assert len(pts) == 4096 and len(np.unique(pts, axis=0)) == 4096
+
+
+def _search(race: bool):  # type: ignore[no-untyped-def]
+    from guidelube_tools.anfis import select as sel
+
+    x, y = friction()
+    return sel.select(sel.default_candidates(x), x, y, folds=8, epochs=10, seed=0,
+                      names=INPUTS, race=race)
+
+
+def test_racing_stops_only_setups_twice_behind_the_best_and_changes_no_score_nor_the_choice() -> None:
+    # racing (the default search) only leaves out the later iteration counts of set-ups
+    # that were over RACE_FACTOR x the best after RACE_AFTER iterations; every score it
+    # keeps is the unraced search's, to the bit, and the choice is the same
+    from guidelube_tools.anfis.select import RACE_AFTER, RACE_FACTOR
+
+    full, raced = _search(False), _search(True)
+    every = {s.candidate: s for s in full.scores}
+    kept = {s.candidate: s for s in raced.scores}
+    assert set(kept) < set(every)
+    for cand, s in kept.items():
+        assert s.rmse == every[cand].rmse and s.random is not None
+        assert np.array_equal(s.random.predicted, every[cand].random.predicted)
+    assert raced.best.candidate == full.best.candidate
+    # the raced set-ups: exactly those whose best of the first counts was over the factor
+    best_baseline = min(s.rmse for s in full.scores if s.candidate.is_baseline)
+    assert raced.raced
+    for cand in {c.with_iterations(0) for c in every if not c.is_baseline}:
+        early = min(every[cand.with_iterations(k)].rmse for k in range(1, RACE_AFTER + 1))
+        later = [cand.with_iterations(k) for k in (5, 10)]
+        if cand in raced.raced:
+            assert early > RACE_FACTOR * best_baseline
+            assert not any(c in kept for c in later)
+        else:
+            assert all(c in kept for c in later)
+    # on these data the baselines are scored first and stay the best so far: every set-up
+    # more than the factor behind them is raced
+    assert len(raced.raced) == sum(
+        min(every[c.with_iterations(k)].rmse for k in range(1, RACE_AFTER + 1)) > RACE_FACTOR * best_baseline
+        for c in {c.with_iterations(0) for c in every if not c.is_baseline})
+
+
+def test_a_search_the_user_narrowed_is_not_raced() -> None:
+    # the source's grid (far behind the baselines: raced in the default search) asked for
+    # with --mfs is scored at every iteration count
+    out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
+                                    target="FKZ_N", mfs=[4, 3, 4], order=0, ridge=1e-9,
+                                    mf_type="gbellmf", folds=4))
+    counts = sorted(s.candidate.iterations for s in out.scores if not s.candidate.is_baseline)
+    assert counts == [1, 2, 3, 5, 10]
+    assert out.metrics["setups_raced"] == 0 and not any("racing" in n for n in out.notes)
+
+
+def test_default_training_reports_the_raced_setups() -> None:
+    out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
+                                    target="FKZ_N"))
+    assert out.metrics["setups"] == 32 and out.metrics["setups_raced"] > 0
+    assert out.metrics["setups_searched"] == len(out.scores) < 152
+    assert any(f"{out.metrics['setups_raced']} of the 30 fuzzy set-ups stopped" in n for n in out.notes)
+    assert "among 32 set-ups" in (out.fis.description or "")
+
+
+def test_models_stopped_in_a_batch_leave_it_and_keep_their_own_results() -> None:
+    # models pruned at iteration 2 (and so leaving the batch) end as if trained 2
+    # iterations alone; the others as if trained alone to the end: trace, history, models
+    x, y = friction()
+    init = genfis_grid(x, [2, 2, 2], "gaussmf", 1)
+    masks = np.stack([x[:, 0] != 500, x[:, 1] != 1.0, x[:, 2] != 0.25,
+                      np.ones(len(y), dtype=bool)]).astype(float)
+    ridges = np.array([1e-4, 1e-4, 1e-1, 1e-9])
+    stop_at_2 = np.array([True, False, True, False])
+
+    def prune(it, trace):  # type: ignore[no-untyped-def]
+        return stop_at_2 if it == 2 else None
+
+    trace: dict[int, np.ndarray] = {}
+    batch = lm.train_batch([init.copy() for _ in masks], x, y, masks, 6, ridge=ridges,
+                           trace=trace, prune=prune)
+    assert batch is not None
+    for k in range(len(masks)):
+        alone_trace: dict[int, np.ndarray] = {}
+        alone = lm.train_batch([init.copy()], x, y, masks[k:k + 1], 2 if stop_at_2[k] else 6,
+                               ridge=ridges[k], trace=alone_trace)
+        assert alone is not None
+        assert np.allclose(batch[k].model.predict(x), alone[0].model.predict(x), rtol=1e-9)
+        n = len(alone[0].train_rmse)
+        assert np.allclose(batch[k].train_rmse[:n], alone[0].train_rmse, rtol=1e-9)
+        assert all(v == batch[k].train_rmse[n - 1] for v in batch[k].train_rmse[n:])
+        for it, pred in trace.items():
+            assert np.allclose(pred[k], alone_trace[min(it, max(alone_trace))][0], rtol=1e-9)
+
+
+def test_memberships_by_distinct_level_are_the_row_by_row_ones(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # grid data evaluate each input's MFs once a level and gather them to the rows: the
+    # same numbers, to the bit, as row by row (bell and Gaussian, trace and models)
+    x, y = friction()
+    masks = np.stack([x[:, 0] != 500, np.ones(len(y), dtype=bool)]).astype(float)
+    for mf_type in ("gbellmf", "gaussmf"):
+        init = genfis_grid(x, [3, 2, 2], mf_type, 1)
+        runs = []
+        for levels in (True, False):
+            if not levels:
+                monkeypatch.setattr(lm._Levels, "of", staticmethod(lambda z: None))
+            trace: dict[int, np.ndarray] = {}
+            res = lm.train_batch([init.copy() for _ in masks], x, y, masks, 5,
+                                 ridge=1e-4, trace=trace, trace_at={1, 3})
+            assert res is not None
+            runs.append((res, trace))
+            monkeypatch.undo()
+        assert lm._Levels.of(lm._Normalised(x, init)[0:len(y)]) is not None  # grid data
+        (a, ta), (b, tb) = runs
+        assert sorted(ta) == sorted(tb) and {1, 3} <= set(ta)
+        assert all(np.array_equal(ta[k], tb[k]) for k in ta)
+        for p, q in zip(a, b, strict=True):
+            assert p.train_rmse == q.train_rmse
+            assert np.array_equal(p.model.predict(x), q.model.predict(x))

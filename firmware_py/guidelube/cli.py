@@ -100,11 +100,12 @@ def _defer_metadata() -> None:
     defer_import("importlib.metadata", functions=("entry_points",))
 
 
-def build_parser(*, with_tools: bool = True,
-                 modules: Sequence[str] = COMMAND_MODULES) -> argparse.ArgumentParser:
+def build_parser(*, with_tools: bool = True, modules: Sequence[str] = COMMAND_MODULES,
+                 tool: str | None = None) -> argparse.ArgumentParser:
     """The whole command tree; with_tools=False leaves the workstation commands out (the
-    box's own commands need no scan of the installed distributions' entry points), and
-    `modules` narrows the edge commands to those modules' (main() does, for `run`)."""
+    box's own commands need no scan of the installed distributions' entry points),
+    `modules` narrows the edge commands to those modules' (main() does, for `run`) and
+    `tool` the workstation commands to that one (main() does, for `guidelube train ...`)."""
     parser = argparse.ArgumentParser(
         prog="guidelube",
         description="Friction-aware lubrication of CNC linear guideways.",
@@ -115,7 +116,7 @@ def build_parser(*, with_tools: bool = True,
     for name in modules:
         importlib.import_module(name).register(sub)
     for ep in _tool_entry_points() if with_tools else ():
-        if ep.name in sub.choices:
+        if ep.name in sub.choices or (tool is not None and ep.name != tool):
             continue  # an edge command is never shadowed by a plug-in
         try:
             module = ep.load()
@@ -127,7 +128,7 @@ def build_parser(*, with_tools: bool = True,
                     f"its module {ep.value} does not load ({type(exc).__name__}: {exc}); "
                     f"reinstall: {TOOLS_INSTALL_HINT}")
     for name in TOOL_COMMANDS if with_tools else ():
-        if name not in sub.choices:
+        if name not in sub.choices and tool in (None, name):
             _register_missing_tool(sub, name, f"guidelube-tools is not installed: {TOOLS_INSTALL_HINT}")
     parser.guidelube_commands = list(sub.choices)  # type: ignore[attr-defined]
     return parser
@@ -142,9 +143,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         _defer_metadata()
         parser = build_parser(with_tools=False, modules=(RUN_MODULE,))
     elif words[:1] == [first] and first in TOOL_COMMANDS:
-        # a workstation command (`guidelube train ...`): the tools' commands only, none of
-        # the box's modules (a tenth of a default 48-row training's CPU time)
-        parser = build_parser(with_tools=True, modules=())
+        # a workstation command (`guidelube train ...`): that command only, none of the
+        # box's modules nor the other tools' (a tenth of a default 48-row training's CPU)
+        parser = build_parser(with_tools=True, modules=(), tool=first)
     else:
         # `guidelube status` starts faster without the entry-point scan; --help lists all
         parser = build_parser(with_tools=first not in EDGE_COMMANDS)

@@ -23,7 +23,8 @@ y^T y - 2 c^T b + c^T G c free of cancellation.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import copy
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,9 +113,37 @@ class _Structure:
         return len(self.counts) + 1 if self.order == 1 else 1
 
 
-def _firing(st: _Structure, z: FloatArray, premise: list[FloatArray]) -> tuple[FloatArray, FloatArray, list[FloatArray]]:
+class _Levels:
+    """One input's distinct values in a chunk and where each row's is: on grid data (48
+    rows, 3-4 levels an input) the memberships and their derivatives are computed once a
+    level and gathered to the rows, the same numbers for a tenth of the exp and pow."""
+
+    def __init__(self, column: FloatArray) -> None:
+        self.values, self.first, self.inverse = np.unique(column, return_index=True,
+                                                          return_inverse=True)
+
+    @staticmethod
+    def of(z: FloatArray) -> list[_Levels] | None:
+        """Per input, when every input has at most half as many distinct values as rows."""
+        out = [_Levels(z[:, i]) for i in range(z.shape[1])]
+        return out if all(2 * lv.values.size <= z.shape[0] for lv in out) else None
+
+    def rows(self, per_level: FloatArray) -> FloatArray:
+        """(F, N, ...) from (F, U, ...)."""
+        return np.take(per_level, self.inverse, axis=1)
+
+
+def _memberships(st: _Structure, z: FloatArray, premise: list[FloatArray],
+                 levels: list[_Levels] | None) -> list[FloatArray]:
+    if levels is None:
+        return [mf_eval(st.mf_type, z[:, i], premise[i]) for i in range(len(premise))]
+    return [lv.rows(mf_eval(st.mf_type, lv.values, premise[i])) for i, lv in enumerate(levels)]
+
+
+def _firing(st: _Structure, z: FloatArray, premise: list[FloatArray],
+            levels: list[_Levels] | None = None) -> tuple[FloatArray, FloatArray, list[FloatArray]]:
     f_count = premise[0].shape[0]
-    mus = [mf_eval(st.mf_type, z[:, i], premise[i]) for i in range(len(premise))]
+    mus = _memberships(st, z, premise, levels)
     n = z.shape[0]
     if st.is_grid:
         w = mus[0]
@@ -132,15 +161,20 @@ def _regressors(st: _Structure, z: FloatArray) -> FloatArray:
     return np.hstack([z, ones]) if st.order == 1 else ones
 
 
-def _design(w: FloatArray, total: FloatArray, reg: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _design(w: FloatArray, total: FloatArray, reg: FloatArray,
+            sw: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+    """The design A (F, n, R k) and the normalised firing wbar (F, n, R); with row weights
+    sw (F, n), the rows of A scaled by them, sqrt(W) A (scaled before the regressors
+    multiply in: k times fewer products)."""
     wbar = w / np.maximum(total, MIN_TOTAL_FIRING)[..., None]
+    src = wbar if sw is None else wbar * sw[..., None]
     if reg.shape[1] == 1:  # zero order: the regressor is the constant 1, A is wbar itself
-        return wbar, wbar
+        return src, wbar
     f_count, n, r = wbar.shape
     k = reg.shape[1]
     a = np.empty((f_count, n, r, k))
     for j in range(k):  # a column of the regressors at a time: several times a broadcast's speed
-        np.multiply(wbar, reg[None, :, j, None], out=a[..., j])
+        np.multiply(src, reg[None, :, j, None], out=a[..., j])
     return a.reshape(f_count, n, r * k), wbar
 
 
@@ -156,7 +190,8 @@ class _Eval:
     sse: FloatArray  # (F,)
     gram: FloatArray  # (F, P, P) with the ridge; dual: the kernel (F, N, N) with the ridge
     fired: list[Fired] | None  # per chunk, when kept (one chunk, or within FIRING_CACHE_BYTES)
-    design: list[tuple[FloatArray, FloatArray]] | None = None  # one chunk: A and wbar
+    # one chunk: sqrt(W) A and wbar (the dual form: W A and wbar)
+    design: list[tuple[FloatArray, FloatArray]] | None = None
 
     def take(self, idx: np.ndarray) -> _Eval:
         """The folds idx only."""
@@ -216,8 +251,10 @@ class _Problem:
         self.single = z.shape[0] <= self.rows
         if self.single and isinstance(z, _Normalised):
             self.z = z[0:z.shape[0]]  # one chunk: normalised once
+        self.levels: list[_Levels] | None = None  # one chunk of grid data: see _Levels
         if self.single:
             self._reg = _regressors(st, self.z[0:z.shape[0]])
+            self.levels = _Levels.of(self.z[0:z.shape[0]])
         # more consequents than rows (the source's [4 3 4] first-order grid: 192 for 48):
         # solve in row space, K = A A^T (N x N), instead of P x P normal equations
         self.dual = self.single and p > z.shape[0]
@@ -232,6 +269,13 @@ class _Problem:
         # stays that of its chunks, while a plain fit may keep up to FIRING_CACHE_BYTES
         self.keep_firing = self.single or (
             weights.shape[0] == 1 and z.shape[0] * per_fire <= FIRING_CACHE_BYTES)
+
+    def take(self, idx: np.ndarray) -> _Problem:
+        """The same problem for the folds idx only (the data, chunks and regressors shared)."""
+        out = copy.copy(self)
+        out.y, out.wt, out.n_train = self.y[idx], self.wt[idx], self.n_train[idx]
+        out.lam, out.yy, out.sw, out.swy = self.lam[idx], self.yy[idx], self.sw[idx], self.swy[idx]
+        return out
 
     def reg(self, s: int, e: int) -> FloatArray:
         """The regressors [z, 1] (first order) or [1] of rows s:e."""
@@ -253,15 +297,14 @@ class _Problem:
         for s, e in self.chunks():
             if self.stop():
                 return None
-            w, total, mus = _firing(self.st, self.z[s:e], theta)
-            a, wbar = _design(w, total, self.reg(s, e))
-            aw = a if self.unit else a * self.sw[:, s:e, None]
+            w, total, mus = _firing(self.st, self.z[s:e], theta, self.levels)
+            aw, wbar = _design(w, total, self.reg(s, e), None if self.unit else self.sw[:, s:e])
             gram += np.matmul(aw.transpose(0, 2, 1), aw)
             rhs += np.einsum("fnp,fn->fp", aw, self.swy[:, s:e])
             if fired is not None:
                 fired.append((w, total, mus))
             if design is not None:
-                design.append((a, wbar))
+                design.append((aw, wbar))
         sse_gram = gram.copy()
         idx = np.arange(p)
         gram[:, idx, idx] += self.lam[:, None]
@@ -277,7 +320,7 @@ class _Problem:
         identity row in the kernel, so it decouples and contributes nothing."""
         if self.stop():
             return None
-        w, total, mus = _firing(self.st, self.z, theta)
+        w, total, mus = _firing(self.st, self.z, theta, self.levels)
         a, wbar = _design(w, total, self.reg(0, self.z.shape[0]))
         aw = a * self.wt[:, :, None]
         n = self.z.shape[0]
@@ -289,7 +332,7 @@ class _Problem:
         r = self.wt * (self.y - np.einsum("fnp,fp->fn", a, c))
         sse = (r * r).sum(axis=1)
         return _Eval(theta=theta, c=c, sse=sse, gram=kern, fired=[(w, total, mus)],
-                     design=[(a, wbar)])
+                     design=[(aw, wbar)])
 
     def predict_all(self, ev: _Eval) -> FloatArray:
         """(F, N) outputs of every fold on every row (centred)."""
@@ -301,7 +344,7 @@ class _Problem:
             if ev.design is not None:
                 wbar = ev.design[i][1]
             else:
-                w, total, _ = ev.fired[i] if ev.fired is not None else _firing(st, self.z[s:e], ev.theta)
+                w, total, _ = ev.fired[i] if ev.fired is not None else _firing(st, self.z[s:e], ev.theta, self.levels)
                 wbar = w / np.maximum(total, MIN_TOTAL_FIRING)[..., None]
             rule_out = np.matmul(self.reg(s, e)[None], cons.transpose(0, 2, 1))  # (F, n, R)
             out[:, s:e] = (wbar * rule_out).sum(axis=-1)
@@ -328,9 +371,10 @@ class _Problem:
             if self.stop():
                 return None
             z = self.z[s:e]
-            w, total, mus = ev.fired[i] if ev.fired is not None else _firing(st, z, ev.theta)
+            w, total, mus = ev.fired[i] if ev.fired is not None else _firing(st, z, ev.theta, self.levels)
             reg = self.reg(s, e)
-            a, wbar = ev.design[i] if ev.design is not None else _design(w, total, reg)
+            aw, wbar = (ev.design[i] if ev.design is not None
+                        else _design(w, total, reg, None if self.unit else sw[:, s:e]))
             f = np.matmul(reg[None], cons.transpose(0, 2, 1))  # (F, n, R): each rule's output
             out = (wbar * f).sum(axis=-1)
             r = y[:, s:e] - out
@@ -343,7 +387,11 @@ class _Problem:
                 mu = mus[i]
                 d_mu = np.divide(g @ st.onehot[i], mu, out=np.zeros_like(mu),
                                  where=mu > MIN_MEMBERSHIP)
-                dmu = mf_grad(st.mf_type, z[:, i], ev.theta[i], mu)
+                if self.levels is None:
+                    dmu = mf_grad(st.mf_type, z[:, i], ev.theta[i], mu)
+                else:  # once a level, gathered to the rows (the chunk is all rows)
+                    lv = self.levels[i]
+                    dmu = lv.rows(mf_grad(st.mf_type, lv.values, ev.theta[i], mu[:, lv.first]))
                 cols.append((d_mu[..., None] * dmu).reshape(f_count, e - s, -1))
             jac = np.concatenate(cols, axis=-1)  # (F, n, Q): d out / d theta
             if self.dual:
@@ -356,11 +404,10 @@ class _Problem:
                 return jtj - proj, jtr
             # J^T W J, J^T W r and A^T W J, each through sqrt(W) (see _Problem)
             if self.unit:
-                js, aw = jac, a
+                js = jac
                 jtr += np.einsum("fnq,fn->fq", js, r)
-            else:
-                swc = sw[:, s:e, None]
-                js, aw = jac * swc, a * swc
+            else:  # aw is sqrt(W) A already
+                js = jac * sw[:, s:e, None]
                 jtr += np.einsum("fnq,fn->fq", js, r * sw[:, s:e])
             jtj += np.matmul(js.transpose(0, 2, 1), js)
             atj += np.matmul(aw.transpose(0, 2, 1), js)
@@ -392,19 +439,30 @@ def train_batch(
     ridge: float | FloatArray = 1e-9,
     tune_premise: bool = True,
     check: tuple[FloatArray, FloatArray] | None = None,
-    trace: list[FloatArray] | None = None,
+    trace: dict[int, FloatArray] | None = None,
+    trace_at: Collection[int] | None = None,
     should_stop: Callable[[], bool] | None = None,
     on_iteration: Callable[[int, float, float | None], None] | None = None,
     keep_models: bool = True,
+    prune: Callable[[int, dict[int, FloatArray]], np.ndarray | None] | None = None,
 ) -> list[TrainResult] | None:
     """Train F models of one structure (same MF type, rules, order and normalisation) on
     raw x (N, n), y (N,), fold f on the rows where weights[f] is 1. Returns one result per
     model with its training RMSE per iteration (`ridge` may differ per model: an array) (the error only falls, so the last
     parameters are the best on the training data; with `check`, one model only, those of
     minimum checking error are kept). `trace`, when given, receives every fold's
-    predictions on every row (F, N) after each iteration (the CV's early stopping). Stopped: the results so far, marked interrupted;
-    None if stopped before the first evaluation. keep_models=False: the results carry
-    the models given, untrained (a caller that wants only `trace` saves a model per fold)."""
+    predictions on every row (F, N) by iteration (1: the initial premise) after each
+    iteration in `trace_at` (all when None) and after the last one run (the CV's early
+    stopping: a count past the last is the last's). `prune`, when given, is called with
+    the iteration and `trace` after each traced iteration and may return a mask (F,) of
+    models to stop there (the CV's racing). Stopped: the results so far, marked
+    interrupted; None if stopped before the first evaluation. keep_models=False: the
+    results carry the models given, untrained (a caller that wants only `trace` saves a
+    model per fold).
+
+    A model that stops (converged, at the damping limit or pruned) leaves the batch once a
+    quarter of the batch has stopped: its parameters no longer change, so the others'
+    arithmetic no longer carries it (its trace and history keep its last values)."""
     base = models[0]
     f_count = len(models)
     stop = should_stop or (lambda: False)
@@ -429,14 +487,37 @@ def train_batch(
     if current is None:
         return None
     n_train = np.maximum(prob.n_train, 1.0)
-    history = [np.sqrt(current.sse / n_train)]
+    history = [np.sqrt(current.sse / n_train)]  # (F,) per iteration, every model given
     damping = np.full(f_count, INITIAL_DAMPING)
     active = np.ones(f_count, dtype=bool)
     interrupted = False
     snapshot = _Snapshot(check, centre, st, models[0])
     snapshot.offer(1, theta, current.c)
-    if trace is not None:
-        trace.append(prob.predict_all(current) + centre[:, None])
+
+    # the batch shrinks as models stop: `live` maps its rows to the models given; a model
+    # that left keeps its last parameters, consequents, error and predictions here
+    live = np.arange(f_count)
+    theta_all = [t.copy() for t in theta] if keep_models else None
+    c_all = np.zeros_like(current.c) if keep_models else None
+    frozen: FloatArray | None = None  # predictions (F, N) of the models that left
+
+    def traced(it: int) -> None:
+        if trace is None or it in trace:
+            return
+        now = prob.predict_all(current) + centre[live, None]
+        if frozen is None:
+            trace[it] = now
+        else:
+            full = frozen.copy()
+            full[live] = now
+            trace[it] = full
+        if prune is not None:
+            stop_mask = prune(it, trace)
+            if stop_mask is not None:
+                active[:] &= ~np.asarray(stop_mask, dtype=bool)[live]
+
+    if trace_at is None or 1 in trace_at:
+        traced(1)
     if on_iteration is not None:
         on_iteration(1, float(history[0][0]), snapshot.last)
     # the folds whose parameters moved since their Jacobian was made (all, at first)
@@ -490,17 +571,44 @@ def train_batch(
         active &= ~(better & (gain < REL_TOL))
         active &= damping < MAX_DAMPING
         active &= current.sse > 0.0
-        history.append(np.sqrt(current.sse / n_train))
+        rmse = history[-1].copy()
+        rmse[live] = np.sqrt(current.sse / n_train)
+        history.append(rmse)
         snapshot.offer(it, theta, current.c)
-        if trace is not None:
-            trace.append(prob.predict_all(current) + centre[:, None])
+        if trace_at is None or it in trace_at:
+            traced(it)
         if on_iteration is not None:
             on_iteration(it, float(history[-1][0]), snapshot.last)
         if not active.any():
             break
+        if check is None and 4 * int((~active).sum()) >= active.size:
+            # a quarter of the batch has stopped: it leaves (see the docstring)
+            drop, keep = np.flatnonzero(~active), np.flatnonzero(active)
+            gone = live[drop]
+            if trace is not None:
+                if frozen is None:
+                    frozen = np.zeros((f_count, prob.y.shape[1]))
+                sub = prob.take(drop)
+                frozen[gone] = sub.predict_all(current.take(drop)) + centre[gone, None]
+            if theta_all is not None and c_all is not None:
+                for t_all, t in zip(theta_all, theta, strict=True):
+                    t_all[gone] = t[drop]
+                c_all[gone] = current.c[drop]
+            live, prob, n_train = live[keep], prob.take(keep), n_train[keep]
+            current = current.take(keep)
+            theta = current.theta
+            damping, active = damping[keep], active[keep]
+            if moved is not None:
+                moved = moved[keep]
+            hg = (hg[0][keep], hg[1][keep])
+    traced(len(history))  # the last iteration run (the loop's `it` is unset without one)
+    if theta_all is not None and c_all is not None:
+        for t_all, t in zip(theta_all, theta, strict=True):
+            t_all[live] = t
+        c_all[live] = current.c
     results = []
     for f, m in enumerate(models):
-        out = _model_of(m, theta, current.c, f, centre, st) if keep_models else m
+        out = _model_of(m, theta_all, c_all, f, centre, st) if theta_all is not None and c_all is not None else m
         hist = [float(h[f]) for h in history]
         res = TrainResult(model=out, train_rmse=hist, step_sizes=[0.0] * len(hist),
                           best_epoch=len(hist), epochs_run=len(hist), interrupted=interrupted)

@@ -294,7 +294,7 @@ def metrics_markdown(outcome: TrainOutcome) -> str:
         lines += ["", *[f"- note: {n}" for n in outcome.notes]]
     if len(outcome.scores) > 1:
         lines += ["", f"## Set-ups by {m.get('selected_by') or 'CV'} error (best first, top 15 "
-                  f"of {len(outcome.scores)})", "",
+                  f"of {len(outcome.scores)} scores of {m.get('setups', '-')} set-ups)", "",
                   "| set-up | grouped RMSE | grouped MAPE % | random RMSE | random MAPE % |",
                   "| --- | --- | --- | --- | --- |"]
         for s in outcome.scores[:15]:

@@ -39,6 +39,14 @@ OPTIMISERS = ("lm", "matlab")
 # rows is overfitting; how far to go is chosen by CV like the rest of the set-up. One LM
 # run per fold gives every count: its predictions are traced after each iteration.
 ITERATION_CHOICES = (1, 2, 3, 5, 10)
+# Racing (the default search): a set-up whose ranking error after RACE_AFTER LM iterations
+# (the best of its first counts) is over RACE_FACTOR times the best score so far is not
+# iterated further; its later counts are not scored. On the source's data no set-up's later
+# counts improved on its first three by more than 12 % (friction and current, all 30 LM
+# set-ups), and a set-up is only chosen by beating the best: twice is far from that. It
+# takes a third of the default search's time (the [4 3 4] grids never come within 2x).
+RACE_AFTER = 3
+RACE_FACTOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -253,11 +261,16 @@ def _model_bytes(model: Anfis, rows: int) -> int:
 def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds: list[Fold],
                      epochs: int, seed: int, optimiser: str,
                      should_stop: Callable[[], bool] | None = None,
+                     race: tuple[Callable[[FloatArray], float], float] | None = None,
                      ) -> list[dict[int, FloatArray]] | None:
     """For each candidate of a group that differs only in the ridge: predictions (F, N) of
     every fold's model (trained on the fold's training rows) on every row, by the number
     of LM iterations (0: the one count run, or not LM); None if stopped. With LM the whole
-    group trains as one batch of folds x ridges, the initial premise built once per fold."""
+    group trains as one batch of folds x ridges, the initial premise built once per fold.
+
+    `race` (the ranking RMSE of a candidate's (F, N) predictions, the best score so far):
+    a candidate over RACE_FACTOR times that after RACE_AFTER iterations stops there, and
+    its dict holds only the counts up to RACE_AFTER."""
     first = group[0]
     if first.is_baseline:
         fit = BASELINES[first.init]
@@ -279,27 +292,56 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
         # the batch in parts of a bounded size (each fold trains alone anyway): on large
         # data or big grids one batch's normal equations alone were hundreds of MB
         step = max(1, BATCH_BYTES // _model_bytes(inits[0], x.shape[0]))
-        parts: list[list[FloatArray]] = []
+        # the iteration counts scored (a group shares its count): the candidate's own (at
+        # most epochs), else every choice up to epochs; only those are traced
+        counts = [k for k in ITERATION_CHOICES if k < epochs] + [epochs]
+        wanted = [min(first.iterations, epochs)] if first.iterations else counts
+        nf = len(folds)
+        racing = (race is not None and not first.iterations and RACE_AFTER in wanted
+                  and RACE_AFTER < epochs and step >= nf)
+        if racing:
+            step -= step % nf  # a part holds whole candidates: each races on all its folds
+        raced: set[int] = set()
+
+        def pruner(start: int, size: int) -> Callable[[int, dict[int, FloatArray]], np.ndarray | None]:
+            def prune(it: int, tr: dict[int, FloatArray]) -> np.ndarray | None:
+                if it != RACE_AFTER or race is None:
+                    return None
+                rank, best = race
+                stop = np.zeros(size, dtype=bool)
+                for j in range(start // nf, (start + size) // nf):
+                    rows = slice(j * nf - start, (j + 1) * nf - start)
+                    if min(rank(tr[k][rows]) for k in tr if k <= RACE_AFTER) > RACE_FACTOR * best:
+                        stop[rows] = True
+                        raced.add(j)
+                return stop
+            return prune
+
+        parts: list[dict[int, FloatArray]] = []
         for s in range(0, len(models), step):
-            part_trace: list[FloatArray] = []
-            results = lm.train_batch(models[s:s + step], x, y, all_weights[s:s + step], epochs,
-                                     ridge=ridges[s:s + step], trace=part_trace,
-                                     should_stop=should_stop, keep_models=False)
+            part_trace: dict[int, FloatArray] = {}
+            part = models[s:s + step]
+            results = lm.train_batch(part, x, y, all_weights[s:s + step],
+                                     max(wanted), ridge=ridges[s:s + step], trace=part_trace,
+                                     trace_at=wanted, should_stop=should_stop, keep_models=False,
+                                     prune=pruner(s, len(part)) if racing else None)
             if results is None or any(r.interrupted for r in results):
                 return None
             parts.append(part_trace)
-        # a part whose folds all stopped early ends its trace early; a stopped fold's
-        # predictions no longer change, as in one batch
-        length = max(len(p) for p in parts)
-        trace = [np.concatenate([p[min(k, len(p) - 1)] for p in parts]) for k in range(length)]
+
+        def at(k: int) -> FloatArray:
+            # a part whose folds all stopped early has no later iterations: a stopped
+            # fold's predictions no longer change, as in one batch
+            return np.concatenate([p[max(i for i in p if i <= k)] for p in parts])
+
+        trace = {k: at(k) for k in wanted}
         out = []
         for j, cand in enumerate(group):
-            part = [t[j * len(folds):(j + 1) * len(folds)] for t in trace]
+            rows = slice(j * nf, (j + 1) * nf)
             if cand.iterations:
-                out.append({0: part[min(cand.iterations, len(part)) - 1]})
+                out.append({0: trace[wanted[0]][rows]})
             else:
-                counts = [k for k in ITERATION_CHOICES if k < epochs] + [epochs]
-                out.append({k: part[min(k, len(part)) - 1] for k in counts})
+                out.append({k: trace[k][rows] for k in counts if j not in raced or k <= RACE_AFTER})
         return out
     out = []
     for cand in group:
@@ -320,14 +362,27 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
 def cross_validate(
     candidate: Candidate | list[Candidate], x: FloatArray, y: FloatArray, random: list[Fold],
     grouped: list[Fold], epochs: int, seed: int, optimiser: str = "lm",
-    should_stop: Callable[[], bool] | None = None,
+    should_stop: Callable[[], bool] | None = None, race_against: float | None = None,
 ) -> list[CvScore] | None:
     """Both estimates of a candidate (or of a group differing only in the ridge), all
     folds fitted in one batch; with LM one score per iteration count (ITERATION_CHOICES up
-    to `epochs`). None if stopped."""
+    to `epochs`). `race_against`: the best ranking RMSE so far, to race against (see
+    RACE_AFTER; a raced candidate has no scores past it). None if stopped."""
     group = candidate if isinstance(candidate, list) else [candidate]
     folds = [*random, *grouped]
-    found = fold_predictions(group, x, y, folds, epochs, seed, optimiser, should_stop)
+    race = None
+    if race_against is not None and math.isfinite(race_against):
+        ranking = range(len(random), len(folds)) if grouped else range(len(random))
+        tests = [(k, np.flatnonzero(folds[k].test)) for k in ranking]
+        held = np.concatenate([idx for _, idx in tests])
+
+        def rank(pred: FloatArray) -> float:
+            """The ranking estimate's RMSE (as Estimate.rmse) of (F, N) predictions."""
+            e = np.concatenate([pred[k, idx] for k, idx in tests]) - y[held]
+            return float(np.sqrt(np.mean(e * e))) if np.all(np.isfinite(e)) else math.inf
+
+        race = (rank, race_against)
+    found = fold_predictions(group, x, y, folds, epochs, seed, optimiser, should_stop, race)
     if found is None:
         return None
     return [s for cand, by_count in zip(group, found, strict=True)
@@ -358,6 +413,7 @@ def _scores(candidate: Candidate, by_count: dict[int, FloatArray], folds: list[F
 class Selection:
     scores: list[CvScore]  # evaluated candidates, best first
     interrupted: bool
+    raced: list[Candidate] = field(default_factory=list)  # stopped after RACE_AFTER iterations
 
     @property
     def best(self) -> CvScore:
@@ -372,10 +428,11 @@ def select(
     candidates: list[Candidate], x: FloatArray, y: FloatArray, *, folds: int, epochs: int,
     seed: int, names: list[str] | None = None, optimiser: str = "lm",
     on_candidate: Callable[[int, CvScore], None] | None = None,
-    should_stop: Callable[[], bool] | None = None,
+    should_stop: Callable[[], bool] | None = None, race: bool = False,
 ) -> Selection:
     """Score every candidate on the same folds; best (lowest ranking RMSE) first, the
-    baselines scored before the rest. Stopping keeps the candidates scored so far."""
+    baselines scored before the rest. Stopping keeps the candidates scored so far. With
+    `race` (LM), a set-up far behind the best so far stops early (RACE_AFTER)."""
     random, grouped = make_folds(x, names or [f"x{i + 1}" for i in range(x.shape[1])], folds, seed)
     ordered = sorted(candidates, key=lambda c: not c.is_baseline)
     # set-ups that differ only in the ridge train as one batch (LM), baselines one by one
@@ -386,11 +443,19 @@ def select(
     scores: list[CvScore] = []
     interrupted = False
     k = 0
+    raced: list[Candidate] = []
     for group in groups.values():
-        found = cross_validate(group, x, y, random, grouped, epochs, seed, optimiser, should_stop)
+        best = min((sc.rmse for sc in scores), default=None) if race else None
+        found = cross_validate(group, x, y, random, grouped, epochs, seed, optimiser,
+                               should_stop, race_against=best)
         if found is None:
             interrupted = True
             break
+        if best is not None and optimiser == "lm" and not group[0].is_baseline and not group[0].iterations:
+            # a raced candidate's counts end at RACE_AFTER, before the run's epochs
+            last = {c: max(sc.candidate.iterations for sc in found
+                           if sc.candidate.with_iterations(0) == c) for c in group}
+            raced += [c for c in group if last[c] < epochs]
         scores += found
         for _ in group:
             if on_candidate is not None:
@@ -398,7 +463,7 @@ def select(
             k += 1
     # ties (common for the ridges that do not bind) go to the simpler model
     scores.sort(key=lambda s: (s.rmse, complexity(s.candidate)))
-    return Selection(scores=scores, interrupted=interrupted)
+    return Selection(scores=scores, interrupted=interrupted, raced=raced)
 
 
 def complexity(c: Candidate) -> int:
@@ -443,5 +508,6 @@ def fit(candidate: Candidate, x: FloatArray, y: FloatArray, epochs: int, seed: i
 
 
 __all__ = ["OPTIMISERS", "Candidate", "CvScore", "Estimate", "Selection", "cross_validate",
-           "default_candidates", "fit", "fold_predictions", "fold_ids", "make_folds", "mape_pct",
+           "RACE_AFTER", "RACE_FACTOR", "default_candidates", "fit", "fold_predictions", "fold_ids",
+           "make_folds", "mape_pct",
            "select"]

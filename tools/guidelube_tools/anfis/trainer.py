@@ -30,6 +30,8 @@ from guidelube_tools.anfis.lm import DEFAULT_ITERATIONS
 from guidelube_tools.anfis.network import Anfis
 from guidelube_tools.anfis.select import (
     OPTIMISERS,
+    RACE_AFTER,
+    RACE_FACTOR,
     Candidate,
     CvScore,
     Estimate,
@@ -253,6 +255,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     folds = min(opt.folds, data.x.shape[0])
     names = opt.input_names or list(opt.inputs)
     scores: list[CvScore] = []
+    raced: list[Candidate] = []
     cv: CvScore | None = None
     if data.x.shape[0] >= 4:
         prog.stage("cross-validating set-ups" if len(candidates) > 1 else "cross-validating",
@@ -263,8 +266,13 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
                          f"{data.x.shape[0]:,} rows; the chosen set-up is trained on all")
         selection = select(search, cv_x, cv_y, folds=folds, epochs=cv_epochs,
                            seed=opt.seed, names=names, optimiser=optimiser,
-                           on_candidate=lambda k, s: prog.advance(), should_stop=should_stop)
-        scores = selection.scores
+                           on_candidate=lambda k, s: prog.advance(), should_stop=should_stop,
+                           race=not narrowed(opt))
+        scores, raced = selection.scores, selection.raced
+        if raced:
+            notes.append(f"{len(raced)} of the {len(search) - len(baseline_candidates(data.x.shape[1]))} "
+                         f"fuzzy set-ups stopped after {RACE_AFTER} LM iterations (racing): their "
+                         f"{scores[0].ranking.method} RMSE was over {RACE_FACTOR:g}x the best so far")
         allowed = [s for s in scores if s.candidate in candidates
                    or s.candidate.with_iterations(0) in candidates]
         if selection.interrupted:
@@ -325,7 +333,9 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "cv_mape_pct": rand.mape_pct if rand else None,
         "cv_folds": rand.folds if rand else None,
         "cv_epochs": cv_epochs,
-        "setups_searched": len(scores),
+        "setups_searched": len(scores),  # scores: a set-up at each LM iteration count
+        "setups": len({sc.candidate.with_iterations(0) for sc in scores}),
+        "setups_raced": len(raced),
         "optimiser": optimiser,
         "epochs": epochs,
         "epochs_run": result.epochs_run,
@@ -373,7 +383,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     }
     name = opt.name or f"{role}_{'faithful' if opt.faithful else 'default'}"
     how = ("the source's set-up (interpolates its grid)" if opt.faithful
-           else f"chosen by {cv.ranking.method if cv else 'no'} CV among {len(scores)} set-ups")
+           else f"chosen by {cv.ranking.method if cv else 'no'} CV among {metrics['setups']} set-ups")
     description = f"{out_name} over {', '.join(input_names)}: {chosen.label()}, {how}"
     fis = to_fis_model(
         model, name=name, role=role, input_names=input_names, output_name=out_name,

@@ -8,6 +8,7 @@ Ctrl-C aborts at once, writing nothing).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import json
@@ -167,6 +168,15 @@ def _mark_lubricated(fis: Any, target: str) -> Any:
     return FisModel.model_validate(data)
 
 
+def _live_bar() -> Any:
+    """rich's progress bar on stderr, a terminal (rich is imported only for it)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+
+
 def handle_train(args: argparse.Namespace) -> int:
     _lubricated_options(args)
     _require_tools()
@@ -175,15 +185,13 @@ def handle_train(args: argparse.Namespace) -> int:
     # Set before numpy loads; a caller's own setting wins.
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    if args.output and Path(args.output).suffix.lower() not in (".json", ".fis"):
+        raise InputError(f"--output {args.output}: must end in .json (or .fis for MATLAB)")
     from guidelube.fis import save_fis
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from guidelube_tools.anfis.trainer import Progress as Hooks
     from guidelube_tools.anfis.trainer import TrainOptions, run_training
 
-    if args.output and Path(args.output).suffix.lower() not in (".json", ".fis"):
-        raise InputError(f"--output {args.output}: must end in .json (or .fis for MATLAB)")
     opt = TrainOptions(
         data=args.data, inputs=args.inputs, target=args.target, faithful=args.faithful,
         check=args.check, epochs=args.epochs, mfs=args.mfs, mf_type=args.mf_type,
@@ -192,28 +200,27 @@ def handle_train(args: argparse.Namespace) -> int:
         output_name=args.output_name, input_names=args.input_names, name=args.name,
         optimiser=args.optimiser,
     )
-    console = Console(stderr=True)
     stop = _StopFlag()
     previous = signal.signal(signal.SIGINT, stop.handler)
-    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), console=console, transient=True,
-                   disable=args.no_progress or not console.is_terminal)
+    bar = _live_bar() if not args.no_progress and sys.stderr.isatty() else None
     task: list[Any] = []
 
-    plain = not args.no_progress and not console.is_terminal
+    plain = not args.no_progress and bar is None
     done = [0, 0]  # steps done in this stage, its total
 
     def stage(name: str, total: int) -> None:
         if plain:  # no live bar off a terminal: one line per stage instead
             print(f"guidelube: {name} ({total} steps)", file=sys.stderr, flush=True)
         done[:] = [0, total]
+        if bar is None:
+            return
         if task:
             bar.update(task[0], visible=False)
             task.clear()
         task.append(bar.add_task(name, total=total))
 
     def advance() -> None:
-        if task:
+        if bar is not None and task:
             bar.advance(task[0])
         done[0] += 1
         # off a terminal: a line at steps 1, 10, 100, ... and at the end, not one per step
@@ -221,7 +228,7 @@ def handle_train(args: argparse.Namespace) -> int:
             print(f"guidelube:   {done[0]}/{done[1]}", file=sys.stderr, flush=True)
 
     try:
-        with bar:
+        with bar if bar is not None else contextlib.nullcontext():
             outcome = run_training(opt, Hooks(stage=stage, advance=advance), should_stop=stop)
     finally:
         signal.signal(signal.SIGINT, previous)
@@ -254,7 +261,7 @@ def handle_train(args: argparse.Namespace) -> int:
         print(f"  grouped CV  RMSE {f(m['grouped_cv_rmse'])}  MAPE {f(m['grouped_cv_mape_pct'])} %  "
               f"({f(m['grouped_cv_folds'])} folds holding out interior levels)")
         print(f"  random CV   RMSE {f(m['cv_rmse'])}  MAPE {f(m['cv_mape_pct'])} %  "
-              f"({f(m['cv_folds'])}-fold; {m['setups_searched']} set-ups, ranked by "
+              f"({f(m['cv_folds'])}-fold; {m['setups']} set-ups, {m['setups_searched']} scores, ranked by "
               f"{m['selected_by'] or '-'})")
         if "check_rmse" in m:
             print(f"  checking    RMSE {f(m['check_rmse'])}  MAPE {f(m['check_mape_pct'])} %")
