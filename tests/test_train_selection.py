@@ -410,6 +410,15 @@ def test_default_training_reports_the_raced_setups() -> None:
     assert out.metrics["setups_searched"] == len(out.scores) < 152
     assert any(f"{out.metrics['setups_raced']} of the 30 fuzzy set-ups stopped" in n for n in out.notes)
     assert "among 32 set-ups" in (out.fis.description or "")
+    assert out.fis.provenance.options["racing"] is True
+    # --no-racing: every set-up at every count, the same choice, and the file says so
+    full = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
+                                     target="FKZ_N", racing=False))
+    assert full.metrics["setups_searched"] == 152 and full.metrics["setups_raced"] == 0
+    assert not any("racing" in n for n in full.notes)
+    assert full.fis.provenance.options["racing"] is False
+    assert full.metrics["setup"] == out.metrics["setup"]
+    assert full.fis.rules == out.fis.rules and full.fis.inputs == out.fis.inputs
 
 
 def test_models_stopped_in_a_batch_leave_it_and_keep_their_own_results() -> None:

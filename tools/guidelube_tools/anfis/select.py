@@ -42,7 +42,7 @@ ITERATION_CHOICES = (1, 2, 3, 5, 10)
 # Racing (the default search): a set-up whose ranking error after RACE_AFTER LM iterations
 # (the best of its first counts) is over RACE_FACTOR times the best score so far is not
 # iterated further; its later counts are not scored. On the source's data no set-up's later
-# counts improved on its first three by more than 12 % (friction and current, all 30 LM
+# counts improved on its first three by more than 12.1 % (friction and current, all 30 LM
 # set-ups), and a set-up is only chosen by beating the best: twice is far from that. It
 # takes a third of the default search's time (the [4 3 4] grids never come within 2x).
 RACE_AFTER = 3

@@ -89,6 +89,7 @@ class TrainOptions:
     input_names: list[str] | None = None
     name: str | None = None
     optimiser: str | None = None  # "lm" (default) or "matlab" (the --faithful one)
+    racing: bool = True  # the default search races (select.RACE_AFTER); --no-racing
 
     def effective_optimiser(self) -> str:
         if self.optimiser is not None:
@@ -267,7 +268,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         selection = select(search, cv_x, cv_y, folds=folds, epochs=cv_epochs,
                            seed=opt.seed, names=names, optimiser=optimiser,
                            on_candidate=lambda k, s: prog.advance(), should_stop=should_stop,
-                           race=not narrowed(opt))
+                           race=opt.racing and not narrowed(opt))
         scores, raced = selection.scores, selection.raced
         if raced:
             notes.append(f"{len(raced)} of the {len(search) - len(baseline_candidates(data.x.shape[1]))} "
@@ -366,6 +367,8 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "seed": opt.seed,
         "input_normalisation": "training range to [0, 1] during training",
     }
+    if not opt.faithful:  # the source's set-up has no search to race
+        options["racing"] = opt.racing and not narrowed(opt)
     if optimiser == "matlab":
         options["initial_step"] = 0.01
     provenance = {

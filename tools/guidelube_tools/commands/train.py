@@ -73,6 +73,9 @@ def register(subparsers: Any) -> None:
                    help="grid partition (genfis1) or fuzzy c-means clusters")
     p.add_argument("--clusters", type=int, help="rules for --init fcm")
     p.add_argument("--folds", type=int, default=8, help="cross-validation folds (default 8)")
+    p.add_argument("--no-racing", dest="racing", action="store_false",
+                   help="score every set-up of the default search at every LM iteration "
+                        "count (by default one over twice the best after 3 iterations stops)")
     p.add_argument("--cv-epochs", type=int, help="epochs per CV fit (default: --epochs)")
     p.add_argument("--seed", type=int, default=0, help="seed of folds and FCM (default 0)")
     p.add_argument("--role", help="model role: current or friction (inferred for IZ_A, FKZ_N)")
@@ -198,7 +201,7 @@ def handle_train(args: argparse.Namespace) -> int:
         order=args.order, ridge=args.ridge, init=args.init, clusters=args.clusters,
         seed=args.seed, folds=args.folds, cv_epochs=args.cv_epochs, role=args.role,
         output_name=args.output_name, input_names=args.input_names, name=args.name,
-        optimiser=args.optimiser,
+        optimiser=args.optimiser, racing=args.racing,
     )
     stop = _StopFlag()
     previous = signal.signal(signal.SIGINT, stop.handler)
