@@ -53,7 +53,7 @@ ensure_venv() {
   case "$have" in
     "${want%% *} "*) local have_extras="${have#* }"; local ok=1
        for e in ${extras//,/ }; do case ",$have_extras," in *",$e,"*) ;; *) ok=0 ;; esac; done
-       [ "$ok" = 1 ] && return 0 ;;
+       [ "$ok" = 1 ] && { compile_sources; return 0; } ;;
   esac
   local args=(-e .)
   case ",$extras," in *,tools,*) args+=(-e ./tools) ;; esac
@@ -67,6 +67,17 @@ ensure_venv() {
     say "pip install failed (full log: $log)"; exit 1
   fi
   printf '%s\n' "$want" >"$stamp"
+  compile_sources
+}
+
+# The checkout's bytecode, made or brought up to date: the editable install runs the sources
+# from here, and where PYTHONDONTWRITEBYTECODE is set (CI images often set it) every command
+# would otherwise compile them again at each start (5 % of a default 48-row training's
+# instructions; the test suite starts hundreds of commands). Python checks each file's
+# stamp, so an edited source is compiled afresh, never run stale.
+compile_sources() {
+  "$VENV/bin/python" -m compileall -q firmware_py/guidelube tools/guidelube_tools \
+    >/dev/null 2>&1 || true
 }
 
 ensure_mosquitto() {
