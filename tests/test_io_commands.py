@@ -240,6 +240,38 @@ def test_pump_test_sigterm_switches_the_relay_off(cabinet, tmp_path):
     assert relay.coils[16] is False
 
 
+def test_pump_test_sigterm_during_a_bus_transaction_lets_it_finish_then_switches_off(
+    cabinet, tmp_path, monkeypatch, capsys
+):
+    # SIGTERM raised an exception wherever the command was, also inside a Modbus read or the
+    # bus lock, which could leave the bus held and the OFF waiting forever with the relay ON
+    # (a CI run timed out so). The signal now only asks to stop: a read it lands in finishes,
+    # then the relay goes OFF and the command exits 130.
+    import os
+
+    from guidelube.cli import main
+    from guidelube.io import adapter
+
+    cfg = write_config(tmp_path, cabinet.port)
+    real_read = adapter.ModbusIO.read
+    finished: list[bool] = []
+
+    def read(self, names, **kw):  # type: ignore[no-untyped-def]
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered while this transaction is going on
+        out = real_read(self, names, **kw)
+        finished.append(True)
+        return out
+
+    monkeypatch.setattr(adapter.ModbusIO, "read", read)
+    before = signal.getsignal(signal.SIGTERM)
+    rc = main(["pump", "test", "--config", str(cfg), "--seconds", "30", "--yes"])
+    out = capsys.readouterr().out
+    assert rc == 130 and finished == [True]
+    assert "interrupted, pump_relay OFF (read back)" in out
+    assert cabinet.devices[3].coils[16] is False
+    assert signal.getsignal(signal.SIGTERM) is before  # the caller's handler is back
+
+
 def _run_on_a_terminal(args: list[str], answer: bytes, timeout: float = 30) -> tuple[int, str]:
     """Run the CLI with a pseudo-terminal as stdin/stdout, answer its prompt."""
     import os

@@ -146,3 +146,44 @@ def test_a_block_one_address_off_fails_at_that_block(sim: int, tmp_path: Path) -
     # temp_td now reads channel 4, which has no thermocouple: full scale
     assert re.search(r"failed block adam-6018 group tc \(temp_td\): out_of_range: above "
                      r"valid_max 50", r.stdout), r.stdout
+
+
+def test_sigterm_inside_a_modbus_call_lets_it_finish_then_stops_with_outputs_off(
+    sim: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # SIGTERM raised at once wherever the check was, also inside a Modbus transaction or the
+    # bus lock (the bus could stay held and the OFFs wait forever): now a signal that lands
+    # in a call lets the call finish, then stops the check (exit 130) with every output OFF
+    import os
+    import signal
+
+    from guidelube.cli import main
+    from guidelube.io import adapter
+
+    real = adapter.ModbusIO.read_all
+    finished: list[bool] = []
+    offs: list[str] = []
+    real_write = adapter.ModbusIO.write_coil
+
+    def read_all(self, **kw):  # type: ignore[no-untyped-def]
+        os.kill(os.getpid(), signal.SIGTERM)  # delivered while this call is going on
+        out = real(self, **kw)
+        finished.append(True)
+        return out
+
+    def write_coil(self, name, value):  # type: ignore[no-untyped-def]
+        r = real_write(self, name, value)
+        if value is False:
+            offs.append(name)
+        return r
+
+    monkeypatch.setattr(adapter.ModbusIO, "read_all", read_all)
+    monkeypatch.setattr(adapter.ModbusIO, "write_coil", write_coil)
+    before = signal.getsignal(signal.SIGTERM)
+    rc = main(["io", "verify", "--config", str(box(tmp_path, sim)), "--yes", "--watchdog-timeout",
+               "1", "--pulse", "0.2"])
+    out = capsys.readouterr().out
+    assert rc == 130 and finished == [True]
+    assert "(interrupted)" in out
+    assert "pump_relay" in offs  # the finally switched the outputs off
+    assert signal.getsignal(signal.SIGTERM) is before

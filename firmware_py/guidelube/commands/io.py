@@ -208,10 +208,6 @@ def run_watch(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Terminated(Exception):
-    pass
-
-
 def run_pump_test(args: argparse.Namespace) -> int:
     from guidelube.clock import RealClock
     from guidelube.errors import GuidelubeError, InputError
@@ -236,25 +232,30 @@ def run_pump_test(args: argparse.Namespace) -> int:
     pressure = "pressure_switch" if "pressure_switch" in cfg.io.signals else None
     outcome: dict[str, Any] = {"signal": args.signal, "seconds": args.seconds}
 
-    def _term(_signum: int, _frame: object) -> None:
-        raise _Terminated()
+    # SIGTERM and Ctrl-C only ask the test to stop: the loop below looks between its steps
+    # (every 0.2 s at most). An exception raised from the handler could land inside a Modbus
+    # transaction or the bus lock and leave the bus held, so that the OFF below waited
+    # forever with the relay ON (seen in CI). SIGINT is handled even when this process was
+    # started with it ignored (a background job of a non-interactive shell inherits that),
+    # as `guidelube run` installs its own handlers.
+    stop: list[str] = []
 
-    previous = signal.signal(signal.SIGTERM, _term)
-    # Ctrl-C stops the test with the relay OFF even when this process was started with
-    # SIGINT ignored (a background job of a non-interactive shell inherits that), as
-    # `guidelube run` installs its own handlers
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    interrupted = False
+    def _stop(signum: int, _frame: object) -> None:
+        stop.append(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    previous_int = signal.signal(signal.SIGINT, _stop)
     try:
         io.open()
-        on = io.write_coil(args.signal, True)
-        outcome["on"] = on.to_dict()
-        if not on.ok:
-            raise GuidelubeError(f"{args.signal} ON not confirmed: {on.quality}: {on.detail}")
+        if not stop:
+            on = io.write_coil(args.signal, True)
+            outcome["on"] = on.to_dict()
+            if not on.ok:
+                raise GuidelubeError(f"{args.signal} ON not confirmed: {on.quality}: {on.detail}")
+            if not args.json:
+                print(f"{args.signal} ON (read back), running {args.seconds:g} s ...", flush=True)
         started = clock.monotonic()
-        if not args.json:
-            print(f"{args.signal} ON (read back), running {args.seconds:g} s ...", flush=True)
-        while (elapsed := clock.monotonic() - started) < args.seconds:
+        while not stop and (elapsed := clock.monotonic() - started) < args.seconds:
             if pressure is not None and "pressure_closed_after_s" not in outcome:
                 r = io.read([pressure], force=True)[pressure]
                 if r.ok and r.value:
@@ -262,8 +263,6 @@ def run_pump_test(args: argparse.Namespace) -> int:
                     if not args.json:
                         print(f"pressure switch closed after {elapsed:.1f} s", flush=True)
             clock.sleep(min(0.2, args.seconds - elapsed))
-    except (KeyboardInterrupt, _Terminated):
-        interrupted = True
     finally:
         # OFF on every path: success, error, Ctrl-C, SIGTERM
         off = io.write_coil(args.signal, False)
@@ -273,6 +272,7 @@ def run_pump_test(args: argparse.Namespace) -> int:
         io.close()
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
+    interrupted = bool(stop)
     outcome["off"] = off.to_dict()
     outcome["interrupted"] = interrupted
     if args.json:

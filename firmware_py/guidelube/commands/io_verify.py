@@ -90,6 +90,51 @@ class _Terminated(Exception):
     pass
 
 
+class _Guard:
+    """SIGTERM and Ctrl-C stop the check at once (a prompt, a pulse's wait), except inside a
+    Modbus call: there the stop waits until the call returns. An exception raised in the
+    middle of a transaction or of the bus lock could leave the bus held, and the OFFs of
+    the `finally` waiting forever with an output ON. After the first stop, further signals
+    are ignored, so that every output's OFF is written."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending = False
+        self.fired = False
+
+    def handler(self, _signum: int, _frame: object) -> None:
+        if self.fired:
+            return
+        if self.depth:
+            self.pending = True
+            return
+        self.fired = True
+        raise _Terminated()
+
+    def call(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        self.depth += 1
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            self.depth -= 1
+            if not self.depth and self.pending and not self.fired:
+                self.fired = True
+                raise _Terminated()
+
+
+class _GuardedIO:
+    """A ModbusIO whose calls run under a _Guard."""
+
+    def __init__(self, io: Any, guard: _Guard) -> None:
+        self._io, self._guard = io, guard
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._io, name)
+        if not callable(attr):
+            return attr
+        return lambda *a, **k: self._guard.call(attr, *a, **k)
+
+
 class _Ask:
     """Questions on stdin (or --yes). No terminal and no answer is a no, never a yes."""
 
@@ -356,12 +401,10 @@ def run_verify(args: argparse.Namespace) -> int:
     out = sys.stderr if args.json else sys.stdout
     ask = _Ask(args.yes, sys.stdin, out)
     started = datetime.now(UTC)
-    io = ModbusIO(cfg.io, RealClock())
-
-    def _term(_signum: int, _frame: object) -> None:
-        raise _Terminated()
-
-    previous = signal.signal(signal.SIGTERM, _term)
+    guard = _Guard()
+    io = _GuardedIO(ModbusIO(cfg.io, RealClock()), guard)
+    previous = signal.signal(signal.SIGTERM, guard.handler)
+    previous_int = signal.signal(signal.SIGINT, guard.handler)
     steps: list[Step] = []
     interrupted = False
     try:
@@ -382,6 +425,7 @@ def run_verify(args: argparse.Namespace) -> int:
                       file=sys.stderr)
         io.close()
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
     counts = {k: sum(1 for s in steps if s.status == k)
               for k in ("pass", "fail", "declined", "not_checked")}
     passed = not interrupted and counts["fail"] == 0 and counts["declined"] == 0 and bool(steps)
