@@ -452,10 +452,9 @@ def select(
             interrupted = True
             break
         if best is not None and optimiser == "lm" and not group[0].is_baseline and not group[0].iterations:
-            # a raced candidate's counts end at RACE_AFTER, before the run's epochs
-            last = {c: max(sc.candidate.iterations for sc in found
-                           if sc.candidate.with_iterations(0) == c) for c in group}
-            raced += [c for c in group if last[c] < epochs]
+            # a raced candidate has no score at the run's epochs (its counts end at RACE_AFTER)
+            scored = {sc.candidate for sc in found}
+            raced += [c for c in group if c.with_iterations(epochs) not in scored]
         scores += found
         for _ in group:
             if on_candidate is not None:

@@ -255,6 +255,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     interrupted = False
     folds = min(opt.folds, data.x.shape[0])
     names = opt.input_names or list(opt.inputs)
+    racing = opt.racing and not narrowed(opt)  # a search the user narrowed is not raced
     scores: list[CvScore] = []
     raced: list[Candidate] = []
     cv: CvScore | None = None
@@ -268,7 +269,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         selection = select(search, cv_x, cv_y, folds=folds, epochs=cv_epochs,
                            seed=opt.seed, names=names, optimiser=optimiser,
                            on_candidate=lambda k, s: prog.advance(), should_stop=should_stop,
-                           race=opt.racing and not narrowed(opt))
+                           race=racing)
         scores, raced = selection.scores, selection.raced
         if raced:
             notes.append(f"{len(raced)} of the {len(search) - len(baseline_candidates(data.x.shape[1]))} "
@@ -368,7 +369,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "input_normalisation": "training range to [0, 1] during training",
     }
     if not opt.faithful:  # the source's set-up has no search to race
-        options["racing"] = opt.racing and not narrowed(opt)
+        options["racing"] = racing
     if optimiser == "matlab":
         options["initial_step"] = 0.01
     provenance = {
