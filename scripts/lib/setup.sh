@@ -1,6 +1,6 @@
 # Shared by scripts/demo and scripts/test: make .venv and install what the project needs.
-# Needs only bash and python3; installs python3-venv and Mosquitto from the system's
-# packages when they are missing (as root, or through sudo).
+# Needs only bash and python3; installs python3-venv, Mosquitto and PostgreSQL from the
+# system's packages when they are missing (as root, or through sudo).
 
 VENV="${GUIDELUBE_VENV:-.venv}"
 
@@ -84,6 +84,15 @@ ensure_mosquitto() {
   if command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ]; then return 0; fi
   apt_install mosquitto mosquitto-clients || {
     say "Mosquitto is missing and could not be installed: run 'apt-get install mosquitto mosquitto-clients' as root"
+    exit 1; }
+}
+
+# The fleet store's tests start a private PostgreSQL cluster (initdb, pg_ctl) from Debian's
+# packages, as the `postgres` user; the system's own cluster is never touched.
+ensure_postgresql() {
+  if compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null; then return 0; fi
+  apt_install postgresql || {
+    say "PostgreSQL is missing and could not be installed: run 'apt-get install postgresql' as root"
     exit 1; }
 }
 
