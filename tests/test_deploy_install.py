@@ -126,3 +126,95 @@ def test_config_default_models_are_the_default_not_the_faithful_ones():
 
     models = Config().models
     assert (models.friction_z, models.current_z) == ("default", "default")
+
+
+def _files_and_dirs(root: Path) -> list[Path]:
+    return sorted(root.rglob("*")) if root.exists() else []
+
+
+def test_a_password_file_becomes_a_credential_loaded_by_a_drop_in_that_survives_reinstall(tmp_path):
+    root = tmp_path / "root"
+    secret = tmp_path / "pw"
+    secret.write_text("hunter2\n")
+    args = ("--destdir", root, "--no-pip", "--python", sys.executable)
+    r = _sh(DEPLOY / "install.sh", *args, "--mqtt-password-file", secret)
+    assert r.returncode == 0, r.stderr
+    cred = root / "etc/guidelube/mqtt-password"
+    dropin = root / "etc/systemd/system/guidelube.service.d/credentials.conf"
+    assert cred.read_text() == "hunter2\n" and oct(cred.stat().st_mode & 0o777) == "0o600"
+    assert "LoadCredential=mqtt-password:/etc/guidelube/mqtt-password" in dropin.read_text()
+    assert "password_credential" in r.stdout  # the example config does not name it yet
+    # a reinstall replaces the unit but keeps the credential and its drop-in
+    unit = root / "etc/systemd/system/guidelube.service"
+    unit.write_text(unit.read_text() + "# edited\n")
+    r = _sh(DEPLOY / "install.sh", *args)
+    assert r.returncode == 0, r.stderr
+    assert unit.read_text() == (DEPLOY / "guidelube.service").read_text()
+    assert "LoadCredential=mqtt-password:" in dropin.read_text()
+    assert cred.read_text() == "hunter2\n"
+    if shutil.which("systemd-analyze") is not None:
+        v = _sh("systemd-analyze", "verify", "--root", root, "guidelube.service", cwd=tmp_path)
+        assert "credentials.conf" not in v.stderr, v.stderr
+    # uninstall keeps them (they are config); --purge removes them
+    assert _sh(DEPLOY / "uninstall.sh", "--destdir", root).returncode == 0
+    assert dropin.exists() and cred.exists()
+    assert _sh(DEPLOY / "uninstall.sh", "--destdir", root, "--purge").returncode == 0
+    assert not dropin.exists() and not cred.exists()
+
+
+def test_a_missing_password_file_is_refused_before_anything_is_made(tmp_path):
+    root = tmp_path / "root"
+    r = _sh(DEPLOY / "install.sh", "--destdir", root, "--no-pip", "--python", sys.executable,
+            "--mqtt-password-file", tmp_path / "nope")
+    assert r.returncode == 2 and r.stderr.startswith("install.sh: password file")
+    assert _files_and_dirs(root) == []
+
+
+def _unreachable_index(tmp_path: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    # an index on loopback where nothing listens: pip fails at once, as offline
+    env.update(PIP_INDEX_URL="http://127.0.0.1:9/simple", PIP_RETRIES="0", PIP_TIMEOUT="2",
+               PIP_NO_CACHE_DIR="1", PIP_FIND_LINKS="", PIP_CONFIG_FILE=os.devnull)
+    return env
+
+
+def test_a_failed_install_leaves_nothing_behind_and_names_its_cause_in_one_line(tmp_path):
+    root = tmp_path / "root"
+    r = _sh(DEPLOY / "install.sh", "--destdir", root, "--python", sys.executable,
+            env=_unreachable_index(tmp_path))
+    assert r.returncode != 0
+    ours = [line for line in r.stderr.splitlines() if line.startswith("install.sh:")]
+    assert len(ours) == 1, r.stderr
+    assert "package index" in ours[0], ours[0]
+    assert "pip:" in r.stderr  # the tail of pip's log above it
+    assert _files_and_dirs(root) == [], _files_and_dirs(root)
+
+
+def test_a_failed_reinstall_keeps_the_working_install(tmp_path):
+    root = tmp_path / "root"
+    r = _sh(DEPLOY / "install.sh", "--destdir", root, "--no-pip", "--python", sys.executable)
+    assert r.returncode == 0, r.stderr
+    marker = root / "opt/guidelube/venv/marker"
+    marker.write_text("the working venv")
+    before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
+    r = _sh(DEPLOY / "install.sh", "--destdir", root, "--python", sys.executable,
+            env=_unreachable_index(tmp_path))
+    assert r.returncode != 0
+    after = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_32_bit_arm_without_compilers_is_refused_in_one_line_before_any_change(tmp_path):
+    fake = tmp_path / "python3"
+    fake.write_text(
+        "#!/bin/sh\n"
+        'case "$*" in *platform.machine*) echo armv7l; exit 0;; esac\n'
+        f'exec {sys.executable} "$@"\n')
+    fake.chmod(0o755)
+    root = tmp_path / "root"
+    env = dict(os.environ, CC="/nonexistent/cc")
+    r = _sh(DEPLOY / "install.sh", "--destdir", root, "--python", fake, env=env)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "armv7l" in r.stderr and "build-essential" in r.stderr and "wheelhouse" in r.stderr
+    assert _files_and_dirs(root) == []

@@ -29,7 +29,7 @@ COMMON_KEYS = {
     "device", "device_class", "enabled_by_default", "encoding", "entity_category",
     "expire_after", "force_update", "icon", "json_attributes_template",
     "json_attributes_topic", "name", "object_id", "payload_available",
-    "payload_not_available", "qos", "state_topic", "unique_id", "value_template",
+    "origin", "payload_not_available", "qos", "state_topic", "unique_id", "value_template",
 }
 DOCUMENTED_KEYS = {
     "sensor": COMMON_KEYS | {"last_reset_value_template", "state_class",

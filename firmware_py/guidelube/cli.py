@@ -46,6 +46,29 @@ TOOL_COMMANDS: dict[str, str] = {
 TOOLS_INSTALL_HINT = "pip install guidelube-tools (from a checkout: pip install ./tools)"
 
 
+def fatal(text: str) -> None:
+    """A command's last word on stderr, one line; at journald priority 3 (err) when stderr
+    is the service's journal stream, so `journalctl -u guidelube -p err` shows why a start
+    failed (without the prefix journald files every line at 6, info)."""
+    from guidelube.logsetup import stream_is_journal
+
+    prefix = "<3>" if stream_is_journal(sys.stderr) else ""
+    print(prefix + text.replace("\n", " "), file=sys.stderr)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, whose usage errors are fatal lines like every other (priority 3 under the
+    journal)."""
+
+    def error(self, message: str) -> Any:  # type: ignore[override]
+        from guidelube.logsetup import stream_is_journal
+
+        if stream_is_journal(sys.stderr):
+            fatal(f"{self.prog}: error: {message}")
+            sys.exit(2)
+        super().error(message)
+
+
 def command_names(parser: argparse.ArgumentParser) -> list[str]:
     """The top-level commands that build_parser() registered."""
     return list(getattr(parser, "guidelube_commands", []))
@@ -106,7 +129,7 @@ def build_parser(*, with_tools: bool = True, modules: Sequence[str] = COMMAND_MO
     box's own commands need no scan of the installed distributions' entry points),
     `modules` narrows the edge commands to those modules' (main() does, for `run`) and
     `tool` the workstation commands to that one (main() does, for `guidelube train ...`)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="guidelube",
         description="Friction-aware lubrication of CNC linear guideways.",
     )
@@ -156,21 +179,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         result = args.func(args)
     except GuidelubeError as exc:
-        print(f"guidelube: {exc}", file=sys.stderr)
+        fatal(f"guidelube: {exc}")
         return exc.exit_code
     except KeyboardInterrupt:
-        print("guidelube: interrupted", file=sys.stderr)
+        fatal("guidelube: interrupted")
         return 130
     except BrokenPipeError:
         return 0
     except Exception as exc:  # a bug, not a user error: one line unless asked for more
         if os.environ.get("GUIDELUBE_DEBUG"):
             raise
-        print(
-            f"guidelube: internal error: {type(exc).__name__}: {exc} "
-            "(set GUIDELUBE_DEBUG=1 for the traceback)",
-            file=sys.stderr,
-        )
+        fatal(f"guidelube: internal error: {type(exc).__name__}: {exc} "
+              "(set GUIDELUBE_DEBUG=1 for the traceback)")
         return 1
     return int(result or 0)
 

@@ -123,6 +123,11 @@ def run_handler(args: argparse.Namespace) -> int:
     if not db.is_absolute():
         db = config_dir / db
     log = logging.getLogger("guidelube.run")
+    from guidelube import instance
+
+    # one controller per state directory, checked before any module is touched (the kernel
+    # frees the lock when this process ends, however it ends)
+    lock = instance.acquire(db)
     io = ModbusIO(cfg.io, clock)
     io.open()
     # the relay goes OFF before anything that could fail (an unreadable state file, a bad
@@ -168,6 +173,7 @@ def run_handler(args: argparse.Namespace) -> int:
             io.close()
             if store is not None:
                 store.close()
+        lock.release()
     return 0
 
 

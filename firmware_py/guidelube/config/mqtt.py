@@ -97,6 +97,10 @@ class MqttConfig(Section):
         "homeassistant", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$"
     )
     """Home Assistant's discovery prefix (its MQTT integration's setting)."""
+    homeassistant_commands: bool = False
+    """With discovery: also a mode select and alarm-acknowledge and lube-now buttons, which
+    send the box's own commands (the broker's ACL must let Home Assistant's user write
+    guidelube/v1/+/+/cmd/#; docs/mqtt.md)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> MqttConfig:

@@ -513,10 +513,13 @@ class StateStore:
     def raise_alarm(
         self, code: str, message: str, at: float, details: dict[str, Any] | None = None
     ) -> bool:
-        """True when newly raised; an alarm already active with that code is left alone."""
+        """True when newly raised; an alarm already active with that code is left alone.
+        A newly raised alarm is also one journal line at priority err (and its clearing one
+        at info): the journal shows what the alarm output and MQTT show, once each."""
         if code in self._active:
             return False
         self._active.add(code)  # active now, for the alarm output, even if kept for later
+        log.error("alarm raised: %s: %s", code, message)
         done, raised = self._write("raise_alarm", lambda: self._raise_alarm_tx(
             code, message, at, details))
         return bool(raised) if done else True
@@ -543,6 +546,7 @@ class StateStore:
         if code not in self._active:
             return False
         self._active.discard(code)
+        log.info("alarm cleared: %s", code)
         done, cleared = self._write("clear_alarm", lambda: self._clear_alarm_tx(code, at))
         return bool(cleared) if done else True
 
