@@ -137,3 +137,22 @@ def no_leaks(request: pytest.FixtureRequest):
     if children:
         problems.append(f"child processes {sorted(children.values())}")
     assert not problems, "test leaked " + "; ".join(problems)
+
+
+@pytest.fixture(scope="session")
+def pg_cluster():
+    """A private PostgreSQL cluster for this test process (one per pytest-xdist worker),
+    started on first use and removed at the end (tests/pg_helpers.py)."""
+    from pg_helpers import PgCluster
+
+    cluster = PgCluster()
+    yield cluster
+    cluster.stop()
+
+
+@pytest.fixture()
+def pg_url(pg_cluster):
+    """A fresh empty database in the private cluster, dropped after the test: its URL."""
+    name = pg_cluster.create_database()
+    yield pg_cluster.url(name)
+    pg_cluster.drop_database(name)

@@ -1,7 +1,7 @@
 """`fleet record` and `fleet oil` on a real Mosquitto: two recorders share the events
 through an MQTT 5 shared subscription, duplicates are dropped by event id, and the oil
-report and plot give the per-machine per-day table against the ordinary baseline; the same
-through PostgreSQL where a server is reachable."""
+report and plot give the per-machine per-day table against the ordinary baseline (SQLite,
+one engineer's laptop; PostgreSQL in test_fleet_store_pg.py)."""
 
 from __future__ import annotations
 
@@ -17,12 +17,11 @@ from typing import Any
 import pytest
 from guidelube.cli import main
 from guidelube_tools.fleet.connection import BrokerOptions
-from guidelube_tools.fleet.record import SqliteStore, open_store, record
+from guidelube_tools.fleet.record import SqliteStore, record
 from mqtt_helpers import Broker, publish_once
 
 DAY1 = datetime(2026, 12, 1, 8, 0, tzinfo=UTC).timestamp()
 DAY = 86400.0
-PG_URL = "postgresql://127.0.0.1:5432/test"
 
 
 def lube(machine: str, seq: int, t: float, oil_ml: float, mode: str = "smart") -> dict[str, Any]:
@@ -115,12 +114,12 @@ def test_two_recorders_share_the_events_and_duplicates_are_stored_once(
     assert sum(r["stored"] for r in res) == len(EVENTS)
     assert sum(r["duplicates"] for r in res) == 2
     assert all(r["stored"] + r["duplicates"] > 0 for r in res), res  # both took a share
-    rows = (
-        sqlite3.connect(db)
-        .execute("SELECT event_id FROM guidelube_events ORDER BY event_id")
-        .fetchall()
-    )
+    conn = sqlite3.connect(db)
+    rows = conn.execute("SELECT event_id FROM guidelube_events ORDER BY event_id").fetchall()
+    cycles = conn.execute("SELECT sum(cycles) FROM guidelube_oil_daily").fetchone()[0]
+    conn.close()
     assert [r[0] for r in rows] == sorted(e["event_id"] for e in EVENTS)
+    assert cycles == len(EVENTS)  # the rollup counted each event once
 
 
 def check_oil_table(rows: list[dict[str, Any]]) -> None:
@@ -172,55 +171,23 @@ def test_oil_refuses_bad_since_and_missing_database(tmp_path: Path, capsys: Any)
     assert "--since 'last week': give a duration like 7d" in capsys.readouterr().err
 
 
-def _pg_available() -> bool:
-    try:
-        import psycopg
-
-        psycopg.connect(PG_URL, connect_timeout=2).close()
-        return True
-    except Exception:
-        return False
-
-
-@pytest.mark.skipif(not _pg_available(), reason=f"no PostgreSQL at {PG_URL}")
-def test_record_and_oil_through_postgresql(broker: Broker, capsys: Any) -> None:
-    import psycopg
-
-    schema = f"guidelube_test_{uuid.uuid4().hex[:8]}"
-    with psycopg.connect(PG_URL, autocommit=True) as admin:
-        admin.execute(f"CREATE SCHEMA {schema}")
-    url = f"{PG_URL}?options=-csearch_path%3D{schema}"
-    try:
-        store = open_store(url)
-        res = run_recorders(
-            broker,
-            [store],
-            lambda: publish_events(broker.port, EVENTS + EVENTS[:1]),
-            len(EVENTS) + 1,
-        )
-        store.close()
-        assert res[0]["stored"] == len(EVENTS) and res[0]["duplicates"] == 1
-        assert main(["fleet", "oil", "--db", url, "--since", "2026-11-30", "--json"]) == 0
-        check_oil_table(json.loads(capsys.readouterr().out))
-    finally:
-        with psycopg.connect(PG_URL, autocommit=True) as admin:
-            admin.execute(f"DROP SCHEMA {schema} CASCADE")
-
-
 def test_oil_baseline_is_the_makers_timer_over_the_machine_time_not_54_ml_per_event(
     tmp_path: Path,
 ) -> None:
     from guidelube_tools.fleet.oil import oil_report
+    from guidelube_tools.fleet.record import parse_message
+    from guidelube_tools.fleet.store import Batch
 
     store = SqliteStore(str(tmp_path / "events.db"))
     # m3 ran 8 hours in smart mode with few, long-spaced cycles (an idle afternoon): the
     # maker's timer (30 s every 330 s at 108 ml/min) would have pumped 54 ml * 3600/330 an hour
+    batch = Batch()
     for i in range(4):
         e = lube("m3", i + 1, DAY1 + i * 7200.0, 20.0)
         e.update(run_s=7200.0, baseline_ml=round(7200.0 * 30 / 330 * 108 / 60, 1))
-        store.insert({"event_id": e["event_id"], "site": "s1", "machine": "m3", "kind": "lube",
-                      "seq": e["seq"], "time": e["time"], "mode": "smart", "oil_ml": 20.0,
-                      "payload": json.dumps(e), "received_at": e["time"]})
+        row = parse_message("guidelube/v1/s1/m3/event/lube", json.dumps(e).encode(), e["time"])
+        batch.events.append(row)  # type: ignore[arg-type]
+    store.write(batch)
     rows = oil_report(store, DAY1 - 1)
     store.close()
     (r,) = rows

@@ -1,4 +1,5 @@
-"""`guidelube fleet`: keygen, status, watch, record, oil, push-fis (the fleet owner's tool).
+"""`guidelube fleet`: keygen, status, watch, record, oil, export, db, push-fis (the fleet
+owner's tool).
 
 Registration is argparse only; each handler imports what it needs (paho, rich, psycopg,
 matplotlib), so a missing extra is a one-line message naming it.
@@ -49,6 +50,8 @@ def register(sub: Any) -> None:
     _broker_args(s)
     s.add_argument("--site", default="+", help="one site only (default: all)")
     s.add_argument("--wait", type=float, default=1.5, help="seconds to collect (1.5)")
+    s.add_argument("--db", help="fleet store (postgresql:// URL or SQLite file): the last "
+                   "recorded state when the broker cannot be reached")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.set_defaults(func=run_status)
 
@@ -62,9 +65,9 @@ def register(sub: Any) -> None:
     w.add_argument("--json", action="store_true", help="one JSON object per line")
     w.set_defaults(func=run_watch)
 
-    r = fs.add_parser("record", help="store events in SQLite or PostgreSQL")
+    r = fs.add_parser("record", help="store events, telemetry and state in the fleet store")
     _broker_args(r)
-    r.add_argument("--db", required=True, help="SQLite file, or a postgresql:// URL")
+    r.add_argument("--db", required=True, help="a postgresql:// URL, or an SQLite file")
     r.add_argument("--group", default="guidelube-recorders", help="shared-subscription group")
     r.add_argument("--site", default="+")
     r.add_argument("--no-share", action="store_true", help="plain subscription (one recorder)")
@@ -73,10 +76,42 @@ def register(sub: Any) -> None:
         help="MQTT client id (default: per group and host; give one "
         "to each recorder when several run on one host)",
     )
+    r.add_argument("--batch-size", type=int, default=1000,
+                   help="commit after this many messages (1000)")
+    r.add_argument("--batch-s", type=float, default=0.5,
+                   help="or when the batch's first message is this old, s (0.5)")
     r.add_argument("--count", type=int, help="stop after N events")
     r.add_argument("--duration", type=float, help="stop after N seconds")
+    r.add_argument("--progress", action="store_true",
+                   help="JSON lines of the running counts on stderr: one when subscribed, "
+                   "then one per committed batch")
     r.add_argument("--json", action="store_true", help="print the counts as JSON at the end")
     r.set_defaults(func=run_record)
+
+    d = fs.add_parser("db", help="make, migrate and tune the fleet store")
+    ds = d.add_subparsers(dest="db_command", metavar="ACTION")
+    ds.required = True
+    for name, text in (("init", "make the schema (idempotent)"),
+                       ("migrate", "bring the schema to this version (idempotent)"),
+                       ("info", "schema version, settings, row counts, partitions"),
+                       ("prune", "drop what is past its retention now")):
+        a = ds.add_parser(name, help=text)
+        a.add_argument("--db", required=True, help="a postgresql:// URL, or an SQLite file")
+        if name in ("init", "migrate"):
+            a.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                           help="a store setting: telemetry_every_s, state_every_s, "
+                           "keep_events_days, keep_telemetry_days, keep_state_days, payload")
+        a.add_argument("--json", action="store_true", help="machine-readable output")
+        a.set_defaults(func=run_db)
+
+    x = fs.add_parser("export", help="recorded events as CSV")
+    x.add_argument("--db", required=True, help="the fleet store: postgresql:// URL or SQLite file")
+    x.add_argument("--since", default="7d", help="7d, 12h, or an ISO date (default 7d)")
+    x.add_argument("--until", help="an ISO date/time (default: now)")
+    x.add_argument("--machine", help="one machine only")
+    x.add_argument("--kind", choices=("lube", "alarm", "rollout"), help="one kind only")
+    x.add_argument("--output", "-o", help="CSV file (default: standard output)")
+    x.set_defaults(func=run_export)
 
     o = fs.add_parser("oil", help="oil per machine per day against the ordinary baseline")
     o.add_argument("--db", required=True, help="the recorder's SQLite file or postgresql:// URL")
@@ -142,7 +177,21 @@ def run_keygen(args: argparse.Namespace) -> int:
 def run_status(args: argparse.Namespace) -> int:
     from guidelube_tools.fleet.status import collect_states, status_rows, to_json
 
-    rows = status_rows(collect_states(_opts(args), site=args.site, wait_s=args.wait))
+    try:
+        states = collect_states(_opts(args), site=args.site, wait_s=args.wait)
+        source = "broker"
+    except GuidelubeError as exc:
+        if not args.db:
+            raise
+        from guidelube_tools.fleet.status import stored_states
+
+        states = stored_states(args.db, site=args.site)
+        source = "store"
+        print(f"guidelube: {exc}; the last recorded state from {_redacted(args.db)} follows",
+              file=sys.stderr)
+    rows = status_rows(states)
+    for r in rows:
+        r["source"] = source
     if args.json:
         print(to_json(rows))
         return 0
@@ -236,43 +285,159 @@ def run_record(args: argparse.Namespace) -> int:
 
     from guidelube_tools.fleet.record import open_store, record
 
+    if args.batch_size < 1 or not args.batch_s > 0:
+        raise InputError("--batch-size must be >= 1 and --batch-s > 0")
     opts = _opts(args)
     if args.client_id:
         opts = replace(opts, client_id=args.client_id)
     store = open_store(args.db)
+    # SIGTERM (systemd stop) and Ctrl-C end the loop between messages: the batch in hand is
+    # committed and acknowledged, never half-written
+    import signal
+    import threading
+
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_a: stop.set())
+                for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         counts = record(
             opts,
             store,
+            stop=stop,
             group=args.group,
             site=args.site,
             shared=not args.no_share,
             max_events=args.count,
             duration_s=args.duration,
+            batch_size=args.batch_size,
+            batch_s=args.batch_s,
+            on_counts=(lambda c: print(json.dumps(c), file=sys.stderr, flush=True))
+            if args.progress else None,
         )
-    except KeyboardInterrupt:
-        counts = {}
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         store.close()
     if args.json:
         print(json.dumps(counts))
-    elif counts:
+    else:
         print(
-            f"stored {counts['stored']} event(s), {counts['duplicates']} duplicate(s), {counts['ignored']} ignored"
+            f"stored {counts['stored']} event(s), {counts['duplicates']} duplicate(s), "
+            f"{counts['ignored']} ignored; {counts['telemetry']} telemetry and "
+            f"{counts['states']} state sample(s); {counts['batches']} batch(es)"
         )
+    return 0
+
+
+def _redacted(db: str) -> str:
+    from guidelube_tools.fleet.store import redact
+
+    return redact(db)
+
+
+def _open_existing(db: str) -> Any:
+    """The store for a report: an SQLite file must exist, a schema must be there."""
+    from guidelube_tools.fleet.store import is_postgres, open_store
+
+    if not is_postgres(db) and not Path(db).exists():
+        raise InputError(f"--db {db}: no such file (run `guidelube fleet record` first)")
+    return open_store(db, create=False)
+
+
+def run_db(args: argparse.Namespace) -> int:
+    from guidelube_tools.fleet.store import SCHEMA_VERSION, open_store, parse_setting
+
+    values: dict[str, str] = {}
+    for item in getattr(args, "set", []):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise InputError(f"--set {item!r}: give NAME=VALUE")
+        values[name.strip()] = parse_setting(name.strip(), value.strip())
+    if args.db_command in ("init", "migrate"):
+        store = open_store(args.db, create=False, check=False)
+        try:
+            before = store.version()
+            if args.db_command == "init":
+                after = store.init()
+            else:
+                before, after = store.migrate()
+            if values:
+                store.set_settings(values)
+            out: dict[str, Any] = {"schema_before": before, "schema": after,
+                                   "settings": store.read_settings()}
+        finally:
+            store.close()
+        if args.json:
+            print(json.dumps(out))
+        else:
+            what = ("already at" if before == after else
+                    "made" if before == 0 else f"migrated from {before} to")
+            print(f"{_redacted(args.db)}: fleet store {what} schema version {after}")
+        return 0
+    store = _open_existing(args.db)
+    try:
+        if args.db_command == "prune":
+            dropped = store.prune(time.time())
+            out = {"dropped": dropped}
+        else:
+            out = {"schema": SCHEMA_VERSION, "settings": store.settings,
+                   "rows": store.counts()}
+            if hasattr(store, "partitions"):
+                out["partitions"] = [p for _t, p in store.partitions()]
+    finally:
+        store.close()
+    if args.json:
+        print(json.dumps(out))
+    elif args.db_command == "prune":
+        print("dropped: " + (", ".join(out["dropped"]) or "nothing"))
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    import csv
+
+    from guidelube_tools.fleet.oil import parse_since
+
+    now = time.time()
+    since = parse_since(args.since, now)
+    until = parse_since(args.until, now) if args.until else None
+    store = _open_existing(args.db)
+    header = ["time_utc", "time", "site", "machine", "kind", "seq", "event_id", "mode",
+              "level", "oil_ml", "baseline_ml", "run_s", "payload"]
+    try:
+        out = open(args.output, "w", newline="", encoding="utf-8") if args.output else sys.stdout  # noqa: SIM115
+    except OSError as exc:
+        store.close()
+        raise InputError(f"--output {args.output}: {exc.strerror}") from None
+    n = 0
+    try:
+        w = csv.writer(out)
+        w.writerow(header)
+        for row in store.events(since, until, args.machine, args.kind):
+            t = float(row[0])
+            w.writerow([time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t))
+                        + f".{int(round((t % 1) * 1000)) % 1000:03d}Z", repr(t),
+                        *["" if v is None else v for v in row[1:]]])
+            n += 1
+    finally:
+        store.close()
+        if args.output:
+            out.close()
+    if args.output:
+        print(f"wrote {n} event(s) to {args.output}", file=sys.stderr)
     return 0
 
 
 def run_oil(args: argparse.Namespace) -> int:
     from guidelube_tools.fleet.oil import oil_report, parse_since, plot
-    from guidelube_tools.fleet.record import open_store
 
     if args.ordinary_on_s <= 0 or args.flow_ml_min <= 0:
         raise InputError("--ordinary-on-s and --flow-ml-min must be > 0")
-    if not args.db.startswith(("postgresql://", "postgres://")) and not Path(args.db).exists():
-        raise InputError(f"--db {args.db}: no such file (run `guidelube fleet record` first)")
     since = parse_since(args.since, time.time())
-    store = open_store(args.db)
+    store = _open_existing(args.db)
     try:
         rows = oil_report(
             store,

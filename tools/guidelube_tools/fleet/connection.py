@@ -78,6 +78,8 @@ class FleetClient:
         *,
         clean_start: bool = True,
         session_expiry_s: int = 0,
+        manual_ack: bool = False,
+        receive_maximum: int | None = None,
     ) -> None:
         self.opts = opts
         self._on_message = on_message
@@ -89,6 +91,7 @@ class FleetClient:
             CallbackAPIVersion.VERSION2,
             client_id=opts.client_id,
             protocol=MQTTProtocolVersion.MQTTv5,
+            manual_ack=manual_ack,
         )
         host, port, tls = opts.host_port()
         if tls or opts.ca_file:
@@ -104,6 +107,9 @@ class FleetClient:
         self._client.on_subscribe = self._subscribe_cb
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = session_expiry_s
+        if receive_maximum is not None:
+            # how many unacknowledged QoS 1 messages the broker may send us at once
+            props.ReceiveMaximum = receive_maximum
         try:
             self._client.connect(host, port, 30, clean_start=clean_start, properties=props)
         except (OSError, ValueError) as exc:
@@ -136,6 +142,10 @@ class FleetClient:
         bad = [c for c in self._suback_codes if getattr(c, "is_failure", False)]
         if bad:
             raise GuidelubeError(f"broker refused the subscription to {topic}: {bad[0]}")
+
+    def ack(self, mid: int, qos: int) -> None:
+        """Acknowledge a message received with manual_ack (after it was stored)."""
+        self._client.ack(mid, qos)
 
     def publish(
         self,

@@ -1,4 +1,5 @@
-"""Oil per machine per day from the recorded lube events, against the ordinary-mode baseline.
+"""Oil per machine per day from the fleet store's daily rollup, against the ordinary-mode
+baseline.
 
 The baseline is what the maker's timer would have pumped in the same machine time: each
 lube event carries `run_s` (the machine time since the box's previous event) and
@@ -12,7 +13,6 @@ UTC dates of the event times, so that every recorder and every reader agree on t
 
 from __future__ import annotations
 
-import json
 import re
 from datetime import UTC, datetime
 from pathlib import Path
@@ -20,7 +20,7 @@ from typing import Any
 
 from guidelube.errors import InputError
 
-from guidelube_tools.fleet.record import EventStore
+from guidelube_tools.fleet.store import PostgresStore, SqliteStore
 
 _SINCE = re.compile(r"^(\d+(?:\.\d+)?)([smhdw])$")
 _UNIT_S = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
@@ -43,66 +43,31 @@ def parse_since(text: str, now: float) -> float:
 
 
 def oil_report(
-    store: EventStore,
+    store: PostgresStore | SqliteStore,
     since: float,
     *,
     ordinary_on_s: float = 30.0,
     flow_ml_min: float = 108.0,
     machine: str | None = None,
 ) -> list[dict[str, Any]]:
+    """Per machine and UTC day since `since`: cycles, oil, the ordinary baseline, saved.
+    The sums come from the store (its daily rollup, and the raw events of a partial first
+    day); only the per-cycle baseline of events without one is added here, because it
+    depends on --ordinary-on-s and --flow-ml-min."""
     baseline_per_cycle = ordinary_on_s * flow_ml_min / 60.0
-    sql = (
-        "SELECT machine, time, mode, oil_ml, payload FROM guidelube_events"
-        " WHERE kind = 'lube' AND time >= ?"
-    )
-    params: tuple[Any, ...] = (since,)
-    if machine:
-        sql += " AND machine = ?"
-        params += (machine,)
-    table: dict[tuple[str, str], dict[str, Any]] = {}
-    for m, t, mode, oil, payload in store.query(sql, params):
-        day = datetime.fromtimestamp(float(t), UTC).date().isoformat()
-        row = table.setdefault(
-            (m, day),
-            {"machine": m, "day": day, "cycles": 0, "oil_ml": 0.0, "baseline_ml": 0.0,
-             "machine_h": 0.0, "modes": {}, "baseline": set()},
-        )
-        row["cycles"] += 1
-        row["oil_ml"] += float(oil or 0.0)
-        base, run_s = _baseline_of(payload)
-        if base is None:
-            row["baseline_ml"] += baseline_per_cycle
-            row["baseline"].add("per cycle")
-        else:
-            row["baseline_ml"] += base
-            row["machine_h"] += run_s / 3600.0
-            row["baseline"].add("machine time")
-        row["modes"][mode or "?"] = row["modes"].get(mode or "?", 0) + 1
     rows = []
-    for key in sorted(table):
-        r = table[key]
-        r["oil_ml"] = round(r["oil_ml"], 3)
-        r["baseline_ml"] = round(r["baseline_ml"], 3)
-        r["machine_h"] = round(r["machine_h"], 3)
-        r["baseline"] = " + ".join(sorted(r["baseline"]))
-        r["saved_ml"] = round(r["baseline_ml"] - r["oil_ml"], 3)
-        r["saved_pct"] = (
-            round(100.0 * r["saved_ml"] / r["baseline_ml"], 1) if r["baseline_ml"] else 0.0
-        )
-        rows.append(r)
+    for m, day, modes, cycles, oil, base, run_s, no_base in store.oil_days(since, machine):
+        baseline = base + no_base * baseline_per_cycle
+        kinds = (["machine time"] if cycles > no_base else []) + (["per cycle"] if no_base else [])
+        saved = round(baseline, 3) - round(oil, 3)
+        rows.append({
+            "machine": m, "day": day, "cycles": cycles, "oil_ml": round(oil, 3),
+            "baseline_ml": round(baseline, 3), "machine_h": round(run_s / 3600.0, 3),
+            "modes": dict(sorted(modes.items())), "baseline": " + ".join(kinds),
+            "saved_ml": round(saved, 3),
+            "saved_pct": round(100.0 * saved / baseline, 1) if baseline else 0.0,
+        })
     return rows
-
-
-def _baseline_of(payload: Any) -> tuple[float | None, float]:
-    """(baseline_ml, run_s) of a stored lube event; (None, 0) when it has none."""
-    try:
-        doc = json.loads(payload) if isinstance(payload, str | bytes) else {}
-    except ValueError:
-        return None, 0.0
-    base, run_s = doc.get("baseline_ml"), doc.get("run_s")
-    ok = all(isinstance(v, int | float) and not isinstance(v, bool) and v >= 0
-             for v in (base, run_s))
-    return (float(base), float(run_s)) if ok else (None, 0.0)
 
 
 def plot(rows: list[dict[str, Any]], path: str | Path) -> None:

@@ -1,212 +1,241 @@
-"""The event recorder: lube, alarm and rollout events into SQLite or PostgreSQL.
+"""The recorder: events, telemetry and state from the broker into the fleet store, in batches.
 
 Several recorders can share the load through an MQTT 5 shared subscription
-($share/GROUP/...): the broker gives each event to one member of the group. A recorder's
-session persists at the broker (clean_start false, a session expiry), so events published
-while it was down are delivered when it comes back. Events are at-least-once, so the table
-is keyed by event_id and a duplicate is ignored (INSERT ... ON CONFLICT DO NOTHING), which
-also makes two recorders writing the same event harmless.
+($share/GROUP/...): the broker gives each message to one member of the group. A recorder's
+session persists at the broker (clean_start false, a session expiry), so messages published
+while it was down are delivered when it comes back.
+
+A batch is committed when it holds `batch_size` messages or when its first message is
+`batch_s` old, whichever comes first; its messages are acknowledged (PUBACK, paho's manual
+ack) only after the commit, so a recorder that dies or loses its database mid-batch leaves
+them with the broker, which delivers them again. Events are at-least-once: the store keys
+them by event id and event time and ignores a duplicate (see fleet.store), which also makes
+two recorders writing the same event harmless.
 """
 
 from __future__ import annotations
 
 import json
 import queue
-import sqlite3
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, Protocol
+from dataclasses import dataclass, replace
+from typing import Any
 
 import paho.mqtt.client as mqtt
 from guidelube.errors import GuidelubeError
 from guidelube.mqtt import topics
 
 from guidelube_tools.fleet.connection import BrokerOptions, FleetClient
-
-DDL = (
-    "CREATE TABLE IF NOT EXISTS guidelube_events ("
-    " event_id TEXT PRIMARY KEY, site TEXT NOT NULL, machine TEXT NOT NULL,"
-    " kind TEXT NOT NULL, seq BIGINT NOT NULL, time DOUBLE PRECISION NOT NULL,"
-    " mode TEXT, oil_ml DOUBLE PRECISION, payload TEXT NOT NULL,"
-    " received_at DOUBLE PRECISION NOT NULL)"
-)
-INDEX = "CREATE INDEX IF NOT EXISTS guidelube_events_mt ON guidelube_events (machine, time)"
-COLUMNS = (
-    "event_id",
-    "site",
-    "machine",
-    "kind",
-    "seq",
-    "time",
-    "mode",
-    "oil_ml",
-    "payload",
-    "received_at",
+from guidelube_tools.fleet.store import (
+    EARLIEST,
+    LATEST,
+    Batch,
+    EventRow,
+    PostgresStore,
+    SqliteStore,
+    StateRow,
+    TelemetryRow,
+    compact,
+    event_from_body,
+    open_store,
+    redact,
 )
 
+__all__ = ["SqliteStore", "PostgresStore", "open_store", "record", "parse_message"]
 
-class EventStore(Protocol):
-    def insert(self, row: dict[str, Any]) -> bool: ...
-    def query(self, sql: str, params: tuple[Any, ...]) -> list[tuple[Any, ...]]: ...
-    def close(self) -> None: ...
+Row = EventRow | TelemetryRow | StateRow
 
 
-class SqliteStore:
-    placeholder = "?"
-
-    def __init__(self, path: str) -> None:
-        try:
-            self.conn = sqlite3.connect(path, check_same_thread=False)
-            self.conn.execute("PRAGMA journal_mode=WAL")
-            self.conn.execute(DDL)
-            self.conn.execute(INDEX)
-            self.conn.commit()
-        except sqlite3.Error as exc:
-            raise GuidelubeError(f"{path}: cannot open the event database: {exc}") from None
-
-    def insert(self, row: dict[str, Any]) -> bool:
-        cur = self.conn.execute(
-            f"INSERT INTO guidelube_events ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})"
-            " ON CONFLICT (event_id) DO NOTHING",
-            tuple(row[c] for c in COLUMNS),
-        )
-        self.conn.commit()
-        return cur.rowcount == 1
-
-    def query(self, sql: str, params: tuple[Any, ...]) -> list[tuple[Any, ...]]:
-        return [tuple(r) for r in self.conn.execute(sql, params).fetchall()]
-
-    def close(self) -> None:
-        self.conn.close()
+def _name_ok(v: Any) -> bool:
+    return isinstance(v, str) and 0 < len(v) <= 64
 
 
-class PostgresStore:
-    placeholder = "%s"
-
-    def __init__(self, url: str) -> None:
-        try:
-            import psycopg
-        except ImportError:
-            from guidelube.errors import MissingExtraError
-
-            raise MissingExtraError("fleet record", "psycopg") from None
-        try:
-            self.conn = psycopg.connect(url, autocommit=True, connect_timeout=5)
-            self.conn.execute(DDL)
-            self.conn.execute(INDEX)
-        except psycopg.Error as exc:
-            raise GuidelubeError(
-                f"cannot use PostgreSQL at {_redact(url)}: {str(exc).strip().splitlines()[0]}"
-            ) from None
-
-    def insert(self, row: dict[str, Any]) -> bool:
-        cur = self.conn.execute(
-            f"INSERT INTO guidelube_events ({', '.join(COLUMNS)}) VALUES ({', '.join(['%s'] * len(COLUMNS))})"
-            " ON CONFLICT (event_id) DO NOTHING",
-            tuple(row[c] for c in COLUMNS),
-        )
-        return cur.rowcount == 1
-
-    def query(self, sql: str, params: tuple[Any, ...]) -> list[tuple[Any, ...]]:
-        return [tuple(r) for r in self.conn.execute(sql.replace("?", "%s"), params).fetchall()]  # type: ignore[arg-type]
-
-    def close(self) -> None:
-        self.conn.close()
+def _time_ok(t: Any) -> bool:
+    return (isinstance(t, int | float) and not isinstance(t, bool)
+            and EARLIEST <= float(t) < LATEST)
 
 
-def _redact(url: str) -> str:
-    if "@" in url and "://" in url:
-        scheme, rest = url.split("://", 1)
-        return f"{scheme}://***@{rest.split('@', 1)[1]}"
-    return url
+def _int_ok(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**63
 
 
-def open_store(target: str) -> EventStore:
-    if target.startswith(("postgresql://", "postgres://")):
-        return PostgresStore(target)
-    return SqliteStore(target)
-
-
-def event_row(topic: str, payload: bytes, received_at: float) -> dict[str, Any] | None:
-    """The row for one event message, or None when it is not a well-formed event."""
+def parse_message(topic: str, payload: bytes, received_at: float,
+                  payload_mode: str = "compact") -> Row | None:
+    """The row for one message, or None when it is not a well-formed event, telemetry or
+    state (a recorder counts those as ignored and never stores them)."""
     parsed = topics.parse(topic)
-    if parsed is None or parsed.kind != "event" or parsed.name not in ("lube", "alarm", "rollout"):
+    if parsed is None:
         return None
     try:
         body = json.loads(payload)
     except (ValueError, UnicodeDecodeError):
         return None
-    if not isinstance(body, dict):
+    if not isinstance(body, dict) or not _time_ok(body.get("time")):
         return None
-    event_id, seq, t = body.get("event_id"), body.get("seq"), body.get("time")
-    if not isinstance(event_id, str) or not isinstance(seq, int) or not isinstance(t, int | float):
+    t = float(body["time"])
+    if parsed.kind == "state":
+        if not isinstance(body.get("online"), bool):
+            return None
+        return StateRow(site=parsed.site, machine=parsed.machine, time=t,
+                        online=body["online"], payload=body)
+    if not _int_ok(body.get("seq")):
         return None
-    oil = body.get("oil_ml")
-    return {
-        "event_id": event_id,
-        "site": parsed.site,
-        "machine": parsed.machine,
-        "kind": parsed.name,
-        "seq": seq,
-        "time": float(t),
-        "mode": body.get("mode") if isinstance(body.get("mode"), str) else None,
-        "oil_ml": float(oil)
-        if isinstance(oil, int | float) and not isinstance(oil, bool)
-        else None,
-        "payload": json.dumps(body, sort_keys=True),
-        "received_at": received_at,
-    }
+    seq = int(body["seq"])
+    if parsed.kind == "telemetry":
+        level = body.get("level")
+        return TelemetryRow(
+            site=parsed.site, machine=parsed.machine, seq=seq, time=t,
+            level=level if isinstance(level, int) and _int_ok(level) and level < 32768 else None,
+            pri_s=_float(body.get("pri_s")), im_a=_float(body.get("im_a")),
+            payload=compact(body, payload_mode) or {},
+        )
+    if parsed.kind != "event" or parsed.name not in ("lube", "alarm", "rollout"):
+        return None
+    if not _name_ok(body.get("event_id")):
+        return None
+    return event_from_body(
+        body, event_id=body["event_id"], site=parsed.site, machine=parsed.machine,
+        kind=parsed.name, seq=seq, time=t, mode=body.get("mode"), oil_ml=body.get("oil_ml"),
+        received_at=received_at, payload_mode=payload_mode,
+    )
+
+
+def _float(v: Any) -> float | None:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+
+@dataclass(frozen=True)
+class Received:
+    mid: int
+    qos: int
+    topic: str
+    payload: bytes
+
+
+class _Counts(dict[str, int]):
+    def events(self) -> int:
+        return self["stored"] + self["duplicates"]
 
 
 def record(
     opts: BrokerOptions,
-    store: EventStore,
+    store: PostgresStore | SqliteStore,
     *,
     group: str = "guidelube-recorders",
     site: str = "+",
     shared: bool = True,
     max_events: int | None = None,
     duration_s: float | None = None,
-    on_event: Callable[[dict[str, Any], bool], None] | None = None,
+    batch_size: int = 1000,
+    batch_s: float = 0.5,
+    prune_every_s: float = 3600.0,
+    on_event: Callable[[EventRow, bool], None] | None = None,
+    on_batch: Callable[[int], None] | None = None,
+    on_counts: Callable[[dict[str, int]], None] | None = None,
     stop: threading.Event | None = None,
     ready: threading.Event | None = None,
 ) -> dict[str, int]:
-    """Record until max_events stored rows arrived, duration_s passed, or stop is set."""
-    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
+    """Record until max_events events arrived (stored or duplicates), duration_s passed, or
+    stop is set; the last partial batch is committed (and acknowledged) before returning.
+    Returns the counts: stored, duplicates, ignored, telemetry, states, batches."""
+    inbox: queue.Queue[Received] = queue.Queue()
 
     def on_message(msg: mqtt.MQTTMessage) -> None:
-        inbox.put((msg.topic, bytes(msg.payload)))
+        inbox.put(Received(msg.mid, msg.qos, msg.topic, bytes(msg.payload)))
 
     stop = stop or threading.Event()
-    opts = BrokerOptions(
-        **{**opts.__dict__, "client_id": opts.client_id or f"guidelube-recorder-{group}"}
-    )
-    client = FleetClient(opts, on_message, clean_start=False, session_expiry_s=7 * 86400)
-    counts = {"stored": 0, "duplicates": 0, "ignored": 0}
-    try:
-        topic = f"{topics.ROOT}/{site}/+/event/#"
-        client.subscribe(f"$share/{group}/{topic}" if shared else topic)
-        if ready is not None:
-            ready.set()  # the broker confirmed the subscription
-        end = time.monotonic() + duration_s if duration_s is not None else None
-        while not stop.is_set():
-            if end is not None and time.monotonic() >= end:
-                break
-            if max_events is not None and counts["stored"] + counts["duplicates"] >= max_events:
-                break
-            try:
-                t, payload = inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            row = event_row(t, payload, time.time())
-            if row is None:
+    opts = replace(opts, client_id=opts.client_id or f"guidelube-recorder-{group}")
+    client = FleetClient(opts, on_message, clean_start=False, session_expiry_s=7 * 86400,
+                         manual_ack=True, receive_maximum=min(65535, 2 * batch_size))
+    counts = _Counts(stored=0, duplicates=0, ignored=0, telemetry=0, states=0, batches=0)
+    payload_mode = store.settings.get("payload", "compact")
+    pending: list[Received] = []
+
+    def flush() -> None:
+        if not pending:
+            return
+        batch = Batch()
+        now = time.time()
+        for m in pending:
+            row = parse_message(m.topic, m.payload, now, payload_mode)
+            if isinstance(row, EventRow):
+                batch.events.append(row)
+            elif isinstance(row, TelemetryRow):
+                batch.telemetry.append(row)
+            elif isinstance(row, StateRow):
+                batch.states.append(row)
+            else:
                 counts["ignored"] += 1
-                continue
-            new = store.insert(row)
-            counts["stored" if new else "duplicates"] += 1
-            if on_event is not None:
-                on_event(row, new)
+        try:
+            written = store.write(batch)
+        except Exception as exc:
+            # nothing acknowledged: the broker keeps the batch and delivers it again
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise GuidelubeError(
+                f"cannot store a batch of {len(pending)} message(s) in {redact(store.url)}: "
+                f"{first} (none acknowledged: the broker delivers them again)"
+            ) from None
+        for m in pending:
+            if m.qos:
+                client.ack(m.mid, m.qos)
+        new = set(written.new_event_ids)
+        counts["stored"] += len(new)
+        counts["duplicates"] += len(batch.events) - len(new)
+        counts["telemetry"] += written.telemetry
+        counts["states"] += written.states
+        counts["batches"] += 1
+        if on_event is not None:
+            for e in batch.events:
+                on_event(e, e.event_id in new)  # a duplicate inside one batch counts once new
+                new.discard(e.event_id)
+        if on_batch is not None:
+            on_batch(len(pending))
+        if on_counts is not None:
+            on_counts(dict(counts))
+        pending.clear()
+
+    try:
+        root = f"{topics.ROOT}/{site}/+"
+        for suffix in ("event/#", "telemetry", "state"):
+            client.subscribe(f"$share/{group}/{root}/{suffix}" if shared else f"{root}/{suffix}")
+        if ready is not None:
+            ready.set()  # the broker confirmed the subscriptions
+        if on_counts is not None:
+            on_counts(dict(counts))  # the first line: subscribed
+        store.prune(time.time())
+        next_prune = time.monotonic() + prune_every_s
+        end = time.monotonic() + duration_s if duration_s is not None else None
+        first_at = 0.0
+        pending_events = 0
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if end is not None and now >= end:
+                    break
+                if max_events is not None and counts.events() + pending_events >= max_events:
+                    break
+                wait = 0.1 if not pending else max(0.0, min(0.1, first_at + batch_s - now))
+                try:
+                    m = inbox.get(timeout=wait)
+                except queue.Empty:
+                    m = None
+                if m is not None:
+                    if not pending:
+                        first_at = time.monotonic()
+                    pending.append(m)
+                    pending_events += "/event/" in m.topic
+                if pending and (len(pending) >= batch_size
+                                or time.monotonic() - first_at >= batch_s):
+                    flush()
+                    pending_events = 0
+                if time.monotonic() >= next_prune:
+                    store.prune(time.time())
+                    next_prune = time.monotonic() + prune_every_s
+        except KeyboardInterrupt:
+            pass  # Ctrl-C: commit what was received, then stop
+        flush()
     finally:
         client.close()
-    return counts
+    return dict(counts)

@@ -56,6 +56,33 @@ def collect_states(
     return dict(sorted(found.items()))
 
 
+def stored_states(db: str, *, site: str = "+") -> dict[str, dict[str, Any]]:
+    """The last state of every machine as the recorders stored it (`guidelube_state_last`):
+    what `fleet status --db` shows when the broker cannot be reached."""
+    from guidelube_tools.fleet.store import is_postgres, open_store
+
+    if not is_postgres(db):
+        from pathlib import Path
+
+        from guidelube.errors import InputError
+
+        if not Path(db).exists():
+            raise InputError(f"--db {db}: no such file")
+    store = open_store(db, create=False)
+    try:
+        found = {}
+        for payload in store.last_states(None if site == "+" else site):
+            try:
+                state = StatePayload.model_validate(payload).model_dump(mode="json")
+            except ValidationError as exc:
+                state = {"machine": payload.get("machine"), "site": payload.get("site"),
+                         "error": f"bad state: {exc.errors()[0]['msg']}"}
+            found[f"{state.get('site')}/{state.get('machine')}"] = state
+    finally:
+        store.close()
+    return dict(sorted(found.items()))
+
+
 def _model_label(m: dict[str, Any]) -> str:
     """v3 for a rolled-out model; the model's name or the start of its id for one from the
     config (it has no roll-out version)."""

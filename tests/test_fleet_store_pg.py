@@ -1,0 +1,291 @@
+"""The fleet store on a private PostgreSQL cluster (tests/pg_helpers.py): the schema made and
+migrated by `fleet db`, monthly partitions, the daily oil rollup kept in the same statement
+as the events so that a redelivered event is never counted twice, telemetry and state
+downsampled into their own partitioned tables, retention, `fleet oil`, `fleet status --db`
+and `fleet export` from the store; recorders in batches behind a real Mosquitto."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import threading
+import uuid
+from collections.abc import Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import psycopg
+import pytest
+from guidelube.cli import main
+from guidelube_tools.fleet.connection import BrokerOptions
+from guidelube_tools.fleet.record import parse_message, record
+from guidelube_tools.fleet.store import Batch, PostgresStore, open_store
+from mqtt_helpers import Broker, publish_once
+
+DAY1 = datetime(2026, 12, 1, 8, 0, tzinfo=UTC).timestamp()
+DAY = 86400.0
+
+
+def lube(machine: str, seq: int, t: float, oil_ml: float, mode: str = "smart",
+         baseline: tuple[float, float] | None = None) -> dict[str, Any]:
+    e: dict[str, Any] = {"machine": machine, "event_id": f"{machine}-{seq}", "seq": seq,
+                         "time": t, "mode": mode, "level": 2 if mode == "smart" else None,
+                         "pri_s": 10.0, "oil_ml": oil_ml, "reasons": ["r1"]}
+    if baseline is not None:
+        e["run_s"], e["baseline_ml"] = baseline
+    return e
+
+
+def batch_of(events: list[dict[str, Any]], site: str = "s1") -> Batch:
+    b = Batch()
+    for e in events:
+        row = parse_message(f"guidelube/v1/{site}/{e['machine']}/event/lube",
+                            json.dumps(e).encode(), e["time"])
+        assert row is not None
+        b.events.append(row)  # type: ignore[arg-type]
+    return b
+
+
+def rollup(url: str) -> dict[tuple[str, str, str], tuple[int, float, float, int]]:
+    with psycopg.connect(url) as conn:
+        rows = conn.execute(
+            "SELECT machine, day::text, mode, cycles, oil_ml::float8, baseline_ml::float8,"
+            " cycles_no_baseline FROM guidelube_oil_daily").fetchall()
+    return {(m, d, mo): (c, o, b, n) for m, d, mo, c, o, b, n in rows}
+
+
+def test_db_init_makes_a_versioned_partitioned_schema_and_is_idempotent(
+    pg_url: str, capsys: Any
+) -> None:
+    assert main(["fleet", "db", "init", "--db", pg_url, "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert (first["schema_before"], first["schema"]) == (0, 2)
+    assert main(["fleet", "db", "init", "--db", pg_url, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["schema_before"] == 2
+    assert main(["fleet", "db", "migrate", "--db", pg_url]) == 0
+    assert "already at schema version 2" in capsys.readouterr().out
+    with psycopg.connect(pg_url) as conn:
+        kinds = dict(conn.execute(
+            "SELECT relname, relkind::text FROM pg_class WHERE relname IN ('guidelube_events',"
+            " 'guidelube_telemetry', 'guidelube_state', 'guidelube_oil_daily')").fetchall())
+        versions = conn.execute("SELECT version FROM guidelube_schema").fetchall()
+        pk = conn.execute(
+            "SELECT pg_get_constraintdef(oid) FROM pg_constraint WHERE conrelid ="
+            " 'guidelube_events'::regclass AND contype = 'p'").fetchone()
+    assert kinds == {"guidelube_events": "p", "guidelube_telemetry": "p",
+                     "guidelube_state": "p", "guidelube_oil_daily": "r"}
+    assert versions == [(2,)]  # init twice recorded one version
+    assert pk is not None and "time" in pk[0]  # the partition column is in the unique key
+
+
+def test_db_settings_are_checked_and_stored(pg_url: str, capsys: Any) -> None:
+    assert main(["fleet", "db", "init", "--db", pg_url, "--set", "telemetry_every_s=-5"]) == 2
+    assert "telemetry_every_s = '-5': must be a number >= 0" in capsys.readouterr().err
+    assert main(["fleet", "db", "init", "--db", pg_url, "--set", "colour=blue"]) == 2
+    assert "unknown store setting 'colour'" in capsys.readouterr().err
+    assert main(["fleet", "db", "init", "--db", pg_url, "--set", "keep_state_days=30",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["settings"]["keep_state_days"] == "30"
+
+
+def test_a_redelivered_batch_is_stored_once_and_the_rollup_counts_it_once(pg_url: str) -> None:
+    store = PostgresStore(pg_url)
+    events = [lube("m1", 1, DAY1, 18.0, baseline=(330.0, 54.0)),
+              lube("m1", 2, DAY1 + 330, 18.5, baseline=(330.0, 54.0)),
+              lube("m1", 3, DAY1 + DAY, 54.0, "ordinary"),
+              lube("m2", 1, DAY1 + 100, 43.2)]
+    first = store.write(batch_of(events))
+    # the broker delivers the first two again, with one new event, in one batch
+    again = store.write(batch_of(events[:2] + [lube("m2", 2, DAY1 + 200, 10.1)]))
+    # and the same event twice inside one batch
+    twice = store.write(batch_of([lube("m2", 3, DAY1 + 300, 5.0)] * 2))
+    store.close()
+    assert (len(first.new_event_ids), first.duplicates) == (4, 0)
+    assert (again.new_event_ids, again.duplicates) == (["m2-2"], 2)
+    assert (twice.new_event_ids, twice.duplicates) == (["m2-3"], 1)
+    r = rollup(pg_url)
+    assert r[("m1", "2026-12-01", "smart")] == (2, 36.5, 108.0, 0)
+    assert r[("m1", "2026-12-02", "ordinary")] == (1, 54.0, 0.0, 1)
+    assert r[("m2", "2026-12-01", "smart")][0] == 3
+    assert r[("m2", "2026-12-01", "smart")][1] == pytest.approx(58.3, abs=1e-9)
+
+
+def test_events_land_in_monthly_partitions_and_prune_drops_old_ones(pg_url: str) -> None:
+    store = PostgresStore(pg_url)
+    nov = datetime(2026, 11, 30, 23, 59, 59, tzinfo=UTC).timestamp()
+    store.write(batch_of([lube("m1", 1, nov, 9.0), lube("m1", 2, nov + 2, 9.0)]))
+    parts = [p for t, p in store.partitions() if t == "guidelube_events"]
+    assert parts == ["guidelube_events_p2026_11", "guidelube_events_p2026_12"]
+    with psycopg.connect(pg_url) as conn:
+        where = conn.execute(
+            "SELECT tableoid::regclass::text, event_id FROM guidelube_events ORDER BY 2"
+        ).fetchall()
+    assert where == [("guidelube_events_p2026_11", "m1-1"), ("guidelube_events_p2026_12", "m1-2")]
+    # nothing is dropped while retention is off (keep_events_days = 0) ...
+    assert store.prune(nov + 400 * DAY) == []
+    store.set_settings({"keep_events_days": "31"})
+    # ... then only the partition whose every row is older than 31 days
+    assert store.prune(datetime(2027, 1, 2, tzinfo=UTC).timestamp()) == [
+        "guidelube_events_p2026_11"]
+    assert [p for t, p in store.partitions() if t == "guidelube_events"] == [
+        "guidelube_events_p2026_12"]
+    # the daily rollup keeps the oil of the dropped month
+    assert rollup(pg_url)[("m1", "2026-11-30", "smart")][:2] == (1, 9.0)
+    store.close()
+
+
+def test_telemetry_and_state_are_downsampled_per_machine_and_interval(pg_url: str) -> None:
+    store = PostgresStore(pg_url)
+    store.set_settings({"telemetry_every_s": "60", "state_every_s": "300"})
+    b = Batch()
+    for i in range(10):  # one telemetry every 20 s for 200 s: 60-s buckets 0..3 hold them
+        row = parse_message("guidelube/v1/s1/m1/telemetry", json.dumps(
+            {"machine": "m1", "event_id": f"t{i}", "seq": i + 1, "time": DAY1 + 20 * i,
+             "level": 2, "im_a": 1.5, "signals": {"iz_a": 1.2}}).encode(), DAY1)
+        b.telemetry.append(row)  # type: ignore[arg-type]
+    for i, online in enumerate([True, True, False]):  # at 0, 100, 400 s
+        row = parse_message("guidelube/v1/s1/m1/state", json.dumps(
+            {"machine": "m1", "site": "s1", "online": online,
+             "status": "online" if online else "offline",
+             "time": DAY1 + [0, 100, 400][i]}).encode(), DAY1)
+        b.states.append(row)  # type: ignore[arg-type]
+    w = store.write(b)
+    assert (w.telemetry, w.states) == (4, 2)
+    assert store.last_states() == [{"machine": "m1", "site": "s1", "online": False,
+                                    "status": "offline", "time": DAY1 + 400}]
+    with psycopg.connect(pg_url) as conn:
+        tele = conn.execute("SELECT extract(epoch FROM sample_time) - %s, payload"
+                            " FROM guidelube_telemetry ORDER BY time", (DAY1,)).fetchall()
+    assert [round(float(t)) for t, _p in tele] == [0, 60, 120, 180]
+    # compact: the fields with a column of their own are not repeated in the payload
+    assert tele[0][1] == {"signals": {"iz_a": 1.2}, "im_a": 1.5}
+    store.close()
+
+
+def test_migrate_converts_a_version_1_events_table_into_partitions_and_the_rollup(
+    pg_url: str, capsys: Any
+) -> None:
+    old = [lube("m1", 1, DAY1, 18.0, baseline=(330.0, 54.0)), lube("m1", 2, DAY1 + 1, 20.0),
+           lube("m2", 1, DAY1 - 40 * DAY, 7.5)]
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        conn.execute(
+            "CREATE TABLE guidelube_events (event_id TEXT PRIMARY KEY, site TEXT NOT NULL,"
+            " machine TEXT NOT NULL, kind TEXT NOT NULL, seq BIGINT NOT NULL, time DOUBLE"
+            " PRECISION NOT NULL, mode TEXT, oil_ml DOUBLE PRECISION, payload TEXT NOT NULL,"
+            " received_at DOUBLE PRECISION NOT NULL)")
+        for e in old:
+            conn.execute("INSERT INTO guidelube_events VALUES (%s, 's1', %s, 'lube', %s, %s,"
+                         " %s, %s, %s, %s)", (e["event_id"], e["machine"], e["seq"], e["time"],
+                                              e["mode"], e["oil_ml"], json.dumps(e), e["time"]))
+    # a report on the old table says what to do
+    assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-10-01"]) == 2
+    assert "run `guidelube fleet db migrate --db URL`" in capsys.readouterr().err
+    assert main(["fleet", "db", "migrate", "--db", pg_url]) == 0
+    assert "migrated from 1 to schema version 2" in capsys.readouterr().out
+    assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-10-01", "--json"]) == 0
+    rows = {(r["machine"], r["day"]): r for r in json.loads(capsys.readouterr().out)}
+    assert set(rows) == {("m1", "2026-12-01"), ("m2", "2026-10-22")}
+    m1 = rows[("m1", "2026-12-01")]
+    assert (m1["cycles"], m1["oil_ml"], m1["baseline_ml"], m1["baseline"]) == (
+        2, 38.0, 108.0, "machine time + per cycle")
+    with psycopg.connect(pg_url) as conn:
+        level = conn.execute("SELECT level FROM guidelube_events WHERE event_id = 'm1-1'"
+                             ).fetchone()
+    assert level == (2,)
+
+
+def test_oil_reads_whole_days_from_the_rollup_and_a_partial_first_day_from_the_events(
+    pg_url: str, capsys: Any
+) -> None:
+    store = PostgresStore(pg_url)
+    store.write(batch_of([lube("m1", 1, DAY1, 10.0), lube("m1", 2, DAY1 + 3600, 11.0),
+                          lube("m1", 3, DAY1 + DAY, 12.0), lube("m2", 1, DAY1 + DAY, 13.0)]))
+    store.close()
+    since = datetime.fromtimestamp(DAY1 + 1800, UTC).isoformat()  # after m1-1, same day
+    assert main(["fleet", "oil", "--db", pg_url, "--since", since, "--json"]) == 0
+    got = {(r["machine"], r["day"]): (r["cycles"], r["oil_ml"])
+           for r in json.loads(capsys.readouterr().out)}
+    assert got == {("m1", "2026-12-01"): (1, 11.0), ("m1", "2026-12-02"): (1, 12.0),
+                   ("m2", "2026-12-02"): (1, 13.0)}
+    assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-12-01", "--machine", "m2",
+                 "--json"]) == 0
+    assert [r["machine"] for r in json.loads(capsys.readouterr().out)] == ["m2"]
+
+
+def test_reports_refuse_a_database_without_a_store_and_an_unreachable_server(
+    pg_url: str, pg_cluster: Any, capsys: Any
+) -> None:
+    assert main(["fleet", "oil", "--db", pg_url]) == 2
+    assert "no fleet store here: run `guidelube fleet db init --db URL`" in (
+        capsys.readouterr().err)
+    from mqtt_helpers import free_port
+
+    dead = f"postgresql://{pg_cluster.user}:secret@127.0.0.1:{free_port()}/x"
+    assert main(["fleet", "oil", "--db", dead]) == 2
+    err = capsys.readouterr().err
+    assert "cannot use PostgreSQL at postgresql://" in err and "secret" not in err
+    assert err.count("\n") == 1
+
+
+def test_export_writes_the_events_as_csv(pg_url: str, tmp_path: Path, capsys: Any) -> None:
+    store = PostgresStore(pg_url)
+    store.write(batch_of([lube("m1", 1, DAY1, 10.0, baseline=(330.0, 54.0)),
+                          lube("m2", 1, DAY1 + 5, 12.5)]))
+    store.close()
+    out = tmp_path / "events.csv"
+    assert main(["fleet", "export", "--db", pg_url, "--since", "2026-12-01",
+                 "--output", str(out)]) == 0
+    assert "wrote 2 event(s)" in capsys.readouterr().err
+    rows = list(csv.DictReader(io.StringIO(out.read_text())))
+    assert [(r["machine"], r["oil_ml"], r["baseline_ml"]) for r in rows] == [
+        ("m1", "10.0", "54.0"), ("m2", "12.5", "")]
+    assert rows[0]["time_utc"] == "2026-12-01T08:00:00.000Z"
+    assert json.loads(rows[0]["payload"]) == {"pri_s": 10.0, "reasons": ["r1"]}
+    assert main(["fleet", "export", "--db", pg_url, "--since", "2026-12-01",
+                 "--machine", "m2"]) == 0
+    assert capsys.readouterr().out.count("m2-1") == 1
+
+
+@pytest.fixture()
+def broker(tmp_path: Path) -> Iterator[Broker]:
+    with Broker(tmp_path / "broker") as b:
+        yield b
+
+
+def test_status_reads_the_last_recorded_state_when_the_broker_is_unreachable(
+    broker: Broker, pg_url: str, capsys: Any
+) -> None:
+    store = open_store(pg_url)
+    stop, ready = threading.Event(), threading.Event()
+    got = threading.Semaphore(0)
+    opts = BrokerOptions(url=f"mqtt://127.0.0.1:{broker.port}",
+                         client_id=f"rec-{uuid.uuid4().hex[:6]}")
+    t = threading.Thread(target=record, args=(opts, store), kwargs=dict(
+        stop=stop, ready=ready, batch_s=0.05, on_batch=lambda n: got.release()))
+    t.start()
+    try:
+        assert ready.wait(20)
+        for m, online in (("m1", True), ("m2", False)):
+            publish_once(broker.port, f"guidelube/v1/s1/{m}/state", json.dumps(
+                {"machine": m, "site": "s1", "online": online,
+                 "status": "online" if online else "offline", "time": DAY1,
+                 "mode": "smart", "oil_today_ml": 12.5, "alarms": ["low_level"]}), retain=True)
+        assert got.acquire(timeout=20)
+        if len(store.last_states()) < 2:
+            assert got.acquire(timeout=20)
+    finally:
+        stop.set()
+        t.join(20)
+        store.close()
+    broker.stop()
+    assert main(["fleet", "status", "--broker", f"mqtt://127.0.0.1:{broker.port}",
+                 "--db", pg_url, "--json"]) == 0
+    captured = capsys.readouterr()
+    rows = json.loads(captured.out)
+    assert [(r["machine"], r["online"], r["source"], r["alarms"]) for r in rows] == [
+        ("m1", True, "store", ["low_level"]), ("m2", False, "store", ["low_level"])]
+    assert "the last recorded state from" in captured.err
+    # without --db an unreachable broker stays an error
+    assert main(["fleet", "status", "--broker", f"mqtt://127.0.0.1:{broker.port}"]) == 2
