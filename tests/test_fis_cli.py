@@ -190,7 +190,7 @@ def test_eval_csv_replaces_an_existing_prediction_column_and_maps_columns(
             "S,doc,f\n600,1.1,0.33\n700,abc,0.3\n",
             r"in\.csv: line 3, column doc: 'abc' is not a number$",
         ),
-        ("S,doc,f\n600,1.1,0.33\n700,1,0.3,9\n", r"in\.csv: line 3: more fields than the header$"),
+        ("S,doc,f\n600,1.1,0.33\n700,1,0.3,9\n", r"in\.csv: line 3: 4 fields, the header has 3$"),
         ("S,doc,f\n600,,0.33\n", r"in\.csv: line 2, column doc: '' is not a number$"),
         ("S,doc,f\n600,nan,0.33\n", r"in\.csv: line 2, column doc: 'nan' is not a number$"),
         ("S,depth,f\n600,1,0.33\n", r"in\.csv: missing column doc \(the header has S, depth, f\)$"),

@@ -490,3 +490,131 @@ def test_a_damaged_rollout_state_runs_the_box_on_the_config_models_with_an_alarm
         assert ROLLOUT_ALARM not in store.active_codes()
     finally:
         store.close()
+
+
+# -- issue 23: hostile CSVs for `guidelube train` and `guidelube fis eval` -------------------
+
+REPO = Path(__file__).resolve().parents[1]
+FRICTION_CSV = REPO / "tools" / "guidelube_tools" / "sim" / "data" / "table_4_6_friction.csv"
+FRICTION_MODEL = REPO / "firmware_py" / "guidelube" / "models" / "friction_default.json"
+CSV_INPUTS = "speed_rpm,doc_mm,feed_mm_rev"
+QUICK_TRAIN = ["--mfs", "2,2,2", "--mf-type", "gbellmf", "--order", "1", "--epochs", "3",
+               "--folds", "4", "--no-progress"]
+
+
+def _friction_rows() -> tuple[str, list[list[str]]]:
+    header, *rows = FRICTION_CSV.read_text().splitlines()
+    return header, [r.split(",") for r in rows]
+
+
+def _csv(path: Path, header: str, rows: list[list[str]]) -> Path:
+    path.write_text("\n".join([header, *(",".join(r) for r in rows)]) + "\n")
+    return path
+
+
+def _peak_rss_mib(argv: list[str], tmp: Path) -> tuple[int, str, float]:
+    """rc, stderr and the peak resident memory (VmHWM: this process's own, not the
+    high-water mark a child inherits from the pytest process it was spawned from) of
+    `guidelube ARGV` as its own process."""
+    probe = ("import sys; from guidelube.cli import main; rc = main(sys.argv[2:]); "
+             "open(sys.argv[1], 'w').write([l for l in open('/proc/self/status') "
+             "if l.startswith('VmHWM')][0].split()[1]); sys.exit(rc)")
+    hwm = tmp / "hwm.txt"
+    proc = subprocess.run([sys.executable, "-c", probe, str(hwm), *argv],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                          timeout=100)
+    return proc.returncode, proc.stderr, int(hwm.read_text()) / 1024
+
+
+@pytest.mark.timeout(120)
+def test_a_64_mb_line_is_refused_at_its_line_without_being_read_whole(tmp_path):
+    pytest.importorskip("guidelube_tools.anfis.trainer")
+    line_mb = 64
+    big = tmp_path / "long.csv"
+    with big.open("w") as fh:
+        fh.write("speed_rpm,doc_mm,feed_mm_rev,FKZ_N\n250,0.5,0.1,521.4\n")
+        for _ in range(line_mb):
+            fh.write("9" * (1 << 20))
+        fh.write("\n")
+    for argv in (["fis", "eval", str(FRICTION_MODEL), "--data", str(big)],
+                 ["train", "--data", str(big), "--inputs", CSV_INPUTS, "--target", "FKZ_N",
+                  "--output", str(tmp_path / "m.json"), *QUICK_TRAIN]):
+        rc, err, peak_mib = _peak_rss_mib(argv, tmp_path)
+        assert rc == 2, err
+        assert re.fullmatch(r"guidelube: \S*long\.csv: line 3: longer than 1,048,576 "
+                            r"characters \(not a table of numbers\)\n", err), err
+        # the old readers held the whole line (and its decoded copy) before refusing it
+        assert peak_mib < line_mb, (argv[0], peak_mib)
+    assert not (tmp_path / "m.json").exists()
+
+
+@pytest.mark.parametrize("value", ["1e308", "-2e9", "1e10"])
+def test_a_target_beyond_1e9_is_refused_at_its_line_with_rc_2_and_no_numpy_warning(
+        tmp_path, capsys, value):
+    pytest.importorskip("guidelube_tools.anfis.trainer")
+    header, rows = _friction_rows()
+    rows[2][-1] = value  # line 4 of the file
+    data = _csv(tmp_path / "big.csv", header, rows)
+    out = tmp_path / "m.json"
+    code, _, err = cli(capsys, "train", "--data", str(data), "--inputs", CSV_INPUTS,
+                       "--target", "FKZ_N", "--output", str(out), *QUICK_TRAIN)
+    line = one_line_refusal(err)
+    assert code == 2 and not out.exists()
+    assert line == (f"guidelube: {data}: line 4, column FKZ_N: {value!r} is beyond the "
+                    "largest magnitude a value may have (+-1e9)")
+    # and fis eval / fis check on the same file: the same refusal when the column is used
+    code, _, err = cli(capsys, "fis", "eval", str(FRICTION_MODEL), "--data", str(data),
+                       "--inputs", "speed_rpm,doc_mm,FKZ_N")
+    assert code == 2 and "line 4, column FKZ_N" in one_line_refusal(err)
+
+
+def test_a_model_the_file_format_cannot_hold_is_one_line_not_a_pydantic_dump(tmp_path, capsys):
+    """Values inside the table's bound whose regression passes the model file's +-1e9: the
+    trainer says so in one line (it printed a 65-line ValidationError and exited 1)."""
+    pytest.importorskip("guidelube_tools.anfis.trainer")
+    import warnings
+
+    header, rows = _friction_rows()
+    rows[2][-1] = "9.9e8"
+    data = _csv(tmp_path / "spread.csv", header, rows)
+    out = tmp_path / "m.json"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy RuntimeWarning would fail the test
+        code, _, err = cli(capsys, "train", "--data", str(data), "--inputs", CSV_INPUTS,
+                           "--target", "FKZ_N", "--output", str(out), "--faithful",
+                           "--no-progress")
+    line = one_line_refusal(err)
+    assert code == 2 and not out.exists()
+    assert line.startswith("guidelube: train: the trained model does not fit a model file: ")
+    assert "is beyond the limit of +-1e+09" in line and "validation error" not in line
+
+
+def test_a_duplicate_header_name_is_refused_by_train_and_fis_eval(tmp_path, capsys):
+    pytest.importorskip("guidelube_tools.anfis.trainer")
+    header, rows = _friction_rows()
+    data = _csv(tmp_path / "dup.csv", header.replace("FSZ_N", "FKZ_N"), rows)
+    want = (f"guidelube: {data}: line 1: the header names column 'FKZ_N' twice "
+            "(fields 10 and 11)")
+    code, _, err = cli(capsys, "train", "--data", str(data), "--inputs", CSV_INPUTS,
+                       "--target", "FKZ_N", "--output", str(tmp_path / "m.json"), *QUICK_TRAIN)
+    assert code == 2 and one_line_refusal(err) == want
+    code, out, err = cli(capsys, "fis", "eval", str(FRICTION_MODEL), "--data", str(data))
+    assert code == 2 and out == "" and one_line_refusal(err) == want
+
+
+def test_csv_refusals_name_the_line_of_the_file(tmp_path, capsys):
+    """Line numbers are the file's: after a quoted field over two lines, after blank lines,
+    and for a bad byte on line 2 (fis eval said line 1)."""
+    cases = [
+        (b"speed_rpm,doc_mm,feed_mm_rev,note\n250,0.5,0.1,\"two\nlines\"\n\n500,x,0.1,n\n",
+         "line 5, column doc_mm: 'x' is not a number"),
+        (b"speed_rpm,doc_mm,feed_mm_rev\n250,0.5,\xff\n", "line 2: not UTF-8 text"),
+        (b"speed_rpm,doc_mm,feed_mm_rev\n250,0.5,0.1\n250,0.5\n", "line 3: 2 fields, the "
+         "header has 3"),
+    ]
+    for i, (content, message) in enumerate(cases):
+        path = tmp_path / f"c{i}.csv"
+        path.write_bytes(content)
+        code, out, err = cli(capsys, "fis", "eval", str(FRICTION_MODEL), "--data", str(path))
+        assert code == 2 and out == ""
+        assert one_line_refusal(err) == f"guidelube: {path}: {message}", content

@@ -364,44 +364,16 @@ def _print_data(data: dict[str, Any], unit: str) -> None:
 
 def read_xy(path: Path, columns: list[str], target: str) -> tuple[Any, Any]:
     """The model inputs (N x n) and the target column of a CSV, as float arrays; every
-    value must be a finite number and every target non-zero (MAPE divides by it)."""
+    value must be a finite number (guidelube.csvread) and every target non-zero (MAPE
+    divides by it)."""
     import numpy as np
 
-    try:
-        fh = path.open(encoding="utf-8-sig", newline="")
-    except OSError as exc:
-        raise DataFileError(f"{path}: cannot read ({exc.strerror})") from None
+    from guidelube.csvread import NumericTable
+
     xs: list[list[float]] = []
     ys: list[float] = []
-    with fh:
-        reader = csv.DictReader(fh)
-        try:
-            header = reader.fieldnames
-        except UnicodeDecodeError as exc:
-            raise DataFileError(
-                f"{path}: not UTF-8 text (byte {exc.start} of the header)"
-            ) from None
-        if not header:
-            raise DataFileError(
-                f"{path}: empty file, expected a header with {', '.join([*columns, target])}"
-            )
-        absent = [c for c in [*columns, target] if c not in header]
-        if absent:
-            raise DataFileError(
-                f"{path}: missing column {', '.join(absent)} (the header has {', '.join(header)})"
-            )
-        rows = iter(reader)
-        while True:
-            try:
-                row = next(rows)
-            except StopIteration:
-                break
-            except UnicodeDecodeError:
-                raise DataFileError(f"{path}: line {reader.line_num + 1}: not UTF-8 text") from None
-            except csv.Error as exc:
-                raise DataFileError(f"{path}: line {reader.line_num}: {exc}") from None
-            line = reader.line_num
-            values = _row_inputs(path, line, row, [*columns, target])
+    with NumericTable(path, [*columns, target]) as table:
+        for line, _, values in table.rows():
             if values[-1] == 0:
                 raise DataFileError(
                     f"{path}: line {line}, column {target}: target 0 leaves the percentage "
@@ -561,43 +533,17 @@ def write_predictions(
     """Write the CSV at `path` to `out` with a `prediction` column (and optionally
     `extrapolated`: clamped or outside the training `domain`), chunk by chunk. Returns
     (rows, rows with clamped inputs, rows outside the training domain)."""
-    try:
-        fh = path.open(encoding="utf-8-sig", newline="")
-    except OSError as exc:
-        raise DataFileError(f"{path}: cannot read ({exc.strerror})") from None
-    with fh:
-        reader = csv.DictReader(fh)
-        try:
-            header = reader.fieldnames
-        except UnicodeDecodeError as exc:
-            raise DataFileError(
-                f"{path}: not UTF-8 text (byte {exc.start} of the header)"
-            ) from None
-        if not header:
-            raise DataFileError(f"{path}: empty file, expected a header with {', '.join(columns)}")
-        absent = [c for c in columns if c not in header]
-        if absent:
-            raise DataFileError(
-                f"{path}: missing column {', '.join(absent)} (the header has {', '.join(header)})"
-            )
+    from guidelube.csvread import NumericTable
+
+    with NumericTable(path, columns) as table:
         added = ["prediction"] + (["extrapolated"] if flag_column else [])
-        writer = csv.DictWriter(
-            out, fieldnames=[c for c in header if c not in added] + added, lineterminator="\n"
-        )
-        writer.writeheader()
-        chunk: list[tuple[int, dict[str, Any], list[float]]] = []
+        kept = [i for i, c in enumerate(table.header) if c not in added]
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow([table.header[i] for i in kept] + added)
+        chunk: list[tuple[int, list[str], list[float]]] = []
         total = outside = off_domain = 0
-        rows = iter(reader)
-        while True:
-            try:
-                row = next(rows)
-            except StopIteration:
-                break
-            except UnicodeDecodeError:
-                raise DataFileError(f"{path}: line {reader.line_num + 1}: not UTF-8 text") from None
-            except csv.Error as exc:
-                raise DataFileError(f"{path}: line {reader.line_num}: {exc}") from None
-            chunk.append((reader.line_num, row, _row_inputs(path, reader.line_num, row, columns)))
+        for line, fields, values in table.rows():
+            chunk.append((line, [fields[i] for i in kept], values))
             if len(chunk) == CSV_CHUNK_ROWS:
                 clamped, off = _flush(path, ev, chunk, writer, flag_column, domain)
                 outside, off_domain, total = outside + clamped, off_domain + off, total + len(chunk)
@@ -610,27 +556,11 @@ def write_predictions(
     return total, outside, off_domain
 
 
-def _row_inputs(path: Path, line: int, row: dict[str, Any], columns: list[str]) -> list[float]:
-    if None in row:
-        raise DataFileError(f"{path}: line {line}: more fields than the header")
-    values = []
-    for col in columns:
-        raw = row.get(col)
-        try:
-            v = float(raw) if raw not in (None, "") else math.nan
-        except ValueError:
-            v = math.nan
-        if not math.isfinite(v):
-            raise DataFileError(f"{path}: line {line}, column {col}: {raw!r} is not a number")
-        values.append(v)
-    return values
-
-
 def _flush(
     path: Path,
     ev: Evaluator,
-    chunk: list[tuple[int, dict[str, Any], list[float]]],
-    writer: csv.DictWriter[str],
+    chunk: list[tuple[int, list[str], list[float]]],
+    writer: Any,
     flag_column: bool,
     domain: Any = None,
 ) -> tuple[int, int]:
@@ -650,11 +580,8 @@ def _flush(
         raise
     off = domain.outside(X) if domain is not None else np.zeros(len(chunk), dtype=bool)
     flags = (extrapolated | off).tolist()
-    for (_, row, _), p, e in zip(chunk, predictions.tolist(), flags, strict=True):
-        row["prediction"] = repr(p)
-        if flag_column:
-            row["extrapolated"] = "1" if e else "0"
-        writer.writerow(row)
+    for (_, fields, _), p, e in zip(chunk, predictions.tolist(), flags, strict=True):
+        writer.writerow([*fields, repr(p), *(("1" if e else "0",) if flag_column else ())])
     return int(extrapolated.sum()), int(off.sum())
 
 

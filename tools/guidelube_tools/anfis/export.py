@@ -130,4 +130,17 @@ def to_fis_model(
         data["validation"] = validation
     if training_domain is not None:
         data["training_domain"] = training_domain
-    return FisModel.model_validate(data)
+    from pydantic import ValidationError
+
+    try:
+        return FisModel.model_validate(data)
+    except ValidationError as exc:
+        # data the file format cannot hold (values near its +-1e9 limit, or so spread that
+        # a regression's coefficients pass it): one line, no model, never pydantic's dump
+        from guidelube.errors import DataFileError
+        from guidelube.fis.io import format_validation_error
+
+        raise DataFileError(
+            format_validation_error("train: the trained model does not fit a model file", exc)
+            + " (the data's values are too large or too spread for it: scale the columns)"
+        ) from None

@@ -230,8 +230,12 @@ def handle_train(args: argparse.Namespace) -> int:
         if plain and (done[0] == done[1] or math.log10(done[0]).is_integer()):
             print(f"guidelube:   {done[0]}/{done[1]}", file=sys.stderr, flush=True)
 
+    import numpy as np
+
     try:
-        with bar if bar is not None else contextlib.nullcontext():
+        # the search meets overflowing set-ups on purpose (a diverging candidate scores
+        # inf and loses); what comes out is checked, so numpy's warnings are not the user's
+        with bar if bar is not None else contextlib.nullcontext(), np.errstate(all="ignore"):
             outcome = run_training(opt, Hooks(stage=stage, advance=advance), should_stop=stop)
     finally:
         signal.signal(signal.SIGINT, previous)
