@@ -105,3 +105,24 @@ def test_non_finite_values_are_stored_as_null_not_refused(tmp_path: Path) -> Non
     (row,) = box.pending()
     assert row.payload_dict()["im_a"] is None and row.payload_dict()["x"] == [None, 2.0]
     box.close()
+
+
+def test_a_new_state_database_starts_a_later_epoch_so_epoch_and_seq_stay_unique(
+        tmp_path: Path) -> None:
+    """After `uninstall --purge` and a reinstall the state database is new and seq starts at
+    1 again; the events carry the epoch of their database, so (epoch, seq) never repeats."""
+    first = Outbox(tmp_path / "old.db")
+    first.enqueue("lube", {"time": 1_800_000_000.7}, machine="m1")
+    first.enqueue("lube", {"time": 1_800_000_900.0}, machine="m1")
+    first.close()
+    again = Outbox(tmp_path / "old.db")  # a restart keeps the epoch
+    again.enqueue("alarm", {"time": 1_800_001_000.0}, machine="m1")
+    old = [(r.payload_dict()["epoch"], r.seq) for r in again.pending()]
+    again.close()
+    assert old == [(1_800_000_000, 1), (1_800_000_000, 2), (1_800_000_000, 3)]
+    new = Outbox(tmp_path / "new.db")  # reinstalled a day later
+    new.enqueue("lube", {"time": 1_800_086_400.0}, machine="m1")
+    (row,) = new.pending()
+    new.close()
+    assert row.seq == 1 and row.payload_dict()["epoch"] == 1_800_086_400
+    assert (row.payload_dict()["epoch"], row.seq) not in old

@@ -196,3 +196,21 @@ def test_edge_command_list_is_exactly_what_the_edge_modules_register():
 
     assert set(build_parser(with_tools=False).guidelube_commands) == EDGE_COMMANDS
     assert set(build_parser().guidelube_commands) == EDGE_COMMANDS | set(TOOL_COMMANDS)
+
+
+def test_every_constraint_pin_is_inside_the_edge_packages_declared_ranges():
+    """deploy/constraints.txt pins exact versions; each must be one pyproject.toml allows
+    (a stale pin outside a raised range would make install.sh fail on every box)."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    deps = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    ranges = {canonicalize_name(r.name): r.specifier for r in map(Requirement, deps)}
+    pins = dict(line.split("==") for line in (REPO / "deploy/constraints.txt").read_text().split()
+                if "==" in line)
+    for name, spec in ranges.items():
+        pinned = {canonicalize_name(k): v for k, v in pins.items()}
+        assert name in pinned, f"{name} is not pinned in deploy/constraints.txt"
+        assert spec.contains(pinned[name]), f"{name}=={pinned[name]} is outside {spec}"

@@ -141,9 +141,11 @@ def enqueue(
     """Store one event in the caller's open transaction; return its sequence number.
 
     `payload` must carry `time` (epoch seconds from the injected clock); `machine` comes from
-    the argument or from `payload["machine"]`. The stored payload gets `machine`, `seq` and
-    `event_id` (a UUID, fixed once stored, so a resend after a crash carries the same id and
-    a consumer can drop the duplicate). Does NOT commit: the caller's commit makes the event
+    the argument or from `payload["machine"]`. The stored payload gets `machine`, `seq`,
+    `epoch` and `event_id` (a UUID, fixed once stored, so a resend after a crash carries the
+    same id and a consumer can drop the duplicate). `epoch` is the whole second of the first
+    event this database ever stored: a new state database (a reinstall with --purge) starts
+    `seq` at 1 again in a new, later epoch, so `(epoch, seq)` stays unique per machine. Does NOT commit: the caller's commit makes the event
     and the record it describes durable together. Returns 0 for a telemetry message that
     the budget policy did not store.
     """
@@ -165,6 +167,11 @@ def enqueue(
 
     # Measure first (with a placeholder seq of the widest likely size), so that a telemetry
     # row that will be refused does not consume a sequence number.
+    conn.execute("INSERT OR IGNORE INTO outbox_meta(key, value) VALUES('epoch', ?)",
+                 (int(time_s),))
+    epoch = int(conn.execute(
+        "SELECT value FROM outbox_meta WHERE key = 'epoch'").fetchone()[0])
+    body["epoch"] = epoch
     probe = dict(body, seq=10**12, event_id=event_id)
     try:
         size = len(json.dumps(probe, separators=(",", ":"), allow_nan=False))

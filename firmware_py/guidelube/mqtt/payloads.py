@@ -37,6 +37,10 @@ class _Event(_Out):
     machine: Name
     event_id: str = Field(min_length=1, max_length=64)
     seq: int = Field(ge=1)
+    epoch: int | None = Field(
+        None, ge=0, description="the state database's epoch (the whole second of its first "
+        "event): a new database restarts seq at 1 in a later epoch; key on event_id, or on "
+        "(epoch, seq)")
     time: Finite = Field(description="epoch seconds")
 
 
