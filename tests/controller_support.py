@@ -48,7 +48,9 @@ def grid_model(csv_path: Path, target: str, role: str, out_name: str) -> dict[st
     return {
         "format": "guidelube-fis", "format_version": 1, "name": out_name, "role": role,
         "axis": "z", "inputs": inputs,
-        "output": {"name": out_name, "unit": "N" if role == "friction" else "A"},
+        # the training targets' span, as the trainer writes it (a model needs one)
+        "output": {"name": out_name, "unit": "N" if role == "friction" else "A",
+                   "range": [min(table.values()), max(table.values())]},
         "order": 0, "rules": {"grid": True, "consequents": consequents},
         "provenance": {"trainer": "tests.controller_support.grid_model"},
     }

@@ -40,7 +40,7 @@ def lathe_grid_model(order: int = 1, role: str = "friction", seed: int = 3) -> d
             consequents.append([0.01 * ((r + seed) % 5), 20.0 + r % 3, 40.0 - r % 4, base])
         else:
             consequents.append([base])
-    return {
+    data = {
         "format": "guidelube-fis",
         "format_version": 1,
         "name": "test-friction-434",
@@ -54,6 +54,20 @@ def lathe_grid_model(order: int = 1, role: str = "friction", seed: int = 3) -> d
         "rules": {"grid": True, "consequents": consequents},
         "provenance": {"trainer": "tests", "trainer_version": "0", "options": {}, "metrics": {}},
     }
+    # the "training targets' span" a trainer would write: the model's own output range over
+    # its input grid (a model needs a span to be plausible, guidelube.fis.plausible)
+    data["output"]["range"] = _grid_output_span(data)
+    return data
+
+
+def _grid_output_span(data: dict[str, Any]) -> list[float]:
+    from guidelube.fis import Evaluator, FisModel
+
+    ev = Evaluator(FisModel.model_validate(data))
+    axes = [[lo + (hi - lo) * k / 6 for k in range(7)]
+            for lo, hi in (i["range"] for i in data["inputs"])]
+    values = [float(ev.evaluate(list(p)).value) for p in itertools.product(*axes)]
+    return [round(min(values), 6), round(max(values), 6)]
 
 
 def explicit_rules_from_grid(data: dict[str, Any]) -> dict[str, Any]:

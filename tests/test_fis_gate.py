@@ -101,10 +101,17 @@ def test_span_scan_cost_is_bounded_for_many_inputs() -> None:
     assert points.shape == (200, 8)
 
 
-def test_model_without_a_declared_target_span_is_not_span_checked(capsys, tmp_path) -> None:
-    path = _save(tmp_path, lathe_grid_model())
+def test_model_without_a_target_span_or_a_training_domain_is_refused_as_not_plausible(
+        capsys, tmp_path) -> None:
+    # issue 21 finding 4: "no output.range" skipped the span check; now it is a refusal
+    data = lathe_grid_model()
+    del data["output"]["range"]
+    assert data.get("training_domain") is None
+    path = _save(tmp_path, data)
     code, out, err = run(capsys, "fis", "check", str(path), "--json")
-    assert code == 0 and json.loads(out)["span"] is None
+    doc = json.loads(out)
+    assert code == 1 and doc["span"] is None and not doc["ok"]
+    assert "not plausible: no output.range" in doc["problems"][0]
 
 
 # --- data ------------------------------------------------------------------------------

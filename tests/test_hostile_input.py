@@ -215,7 +215,10 @@ def test_roll_out_sanity_check_of_an_8_input_model_is_bounded_in_memory():
                         expires="2027-01-01T00:00:00Z")
     tracemalloc.start()
     try:
-        check_fis_model(body, manifest)  # plausible everywhere: accepted
+        # every check runs over it within bounded memory; it has no output.range, so the
+        # last one (guidelube.fis.plausible: a model needs a target span) refuses it
+        with pytest.raises(EnvelopeRejected, match="not plausible: no output.range"):
+            check_fis_model(body, manifest)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()

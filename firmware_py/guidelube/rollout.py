@@ -22,7 +22,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -76,12 +76,16 @@ def rejected_outcome(exc: EnvelopeRejected) -> Outcome:
     return Outcome("rejected", m.slot, m.version, m.model_id, exc.reason, exc.detail)
 
 
-def check_fis_model(model_bytes: bytes, manifest: Manifest) -> None:
+def check_fis_model(model_bytes: bytes, manifest: Manifest, *,
+                    friction_levels_n: Sequence[float] | None = None) -> None:
     """Schema and sanity of a FIS file, through the FIS part (guidelube.fis).
 
     Schema: the file parses as our FIS format. Sanity: over a grid spanning each input's
     range, every output is finite and within PLAUSIBLE_OUTPUT for the manifest's role, and
-    within half its training targets' span of that span (`fis check` applies the same).
+    within half its training targets' span of that span (`fis check` applies the same),
+    and plausible (guidelube.fis.plausible: a target span that has a width, from
+    `output.range` or the training domain; a friction model whose predictions reach at
+    least two of `friction_levels_n`, the source's levels when not given).
     Any failure, of any kind, is an EnvelopeRejected: a hostile model is refused, it never
     stops the caller. The grid is generated and evaluated in chunks: bounded memory.
     """
@@ -132,6 +136,13 @@ def check_fis_model(model_bytes: bytes, manifest: Manifest) -> None:
         raise
     except Exception as exc:
         raise EnvelopeRejected("sanity", f"span scan failed ({type(exc).__name__})") from None
+    from guidelube.fis.plausible import plausibility_problem
+
+    problem = plausibility_problem(model, friction_levels_n, excursion=False)
+    if problem is not None:
+        raise EnvelopeRejected(
+            "sanity", f"model {manifest.model_id} v{manifest.version} is not plausible: "
+            f"{problem}")
 
 
 def _check_span(fis: Any, model: Any) -> None:

@@ -220,6 +220,10 @@ def run_check(args: argparse.Namespace) -> int:
         raise FisFileError(f"{args.file}: span scan: {exc}") from None
     info["span"] = span.to_dict() if span is not None else None
     problems = [f"{args.file}: {span.problem()}"] if span is not None and not span.ok else []
+    from guidelube.fis.plausible import plausibility_problem
+
+    if not problems and (implausible := plausibility_problem(model)) is not None:
+        problems.append(f"{args.file}: not plausible: {implausible}")
     if args.data is not None:
         # the gate's numbers at the top level: rows, mape_pct, max_ape_pct, rmse, levels
         info.update(_check_data(args, model))

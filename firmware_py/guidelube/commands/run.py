@@ -101,7 +101,7 @@ def run_handler(args: argparse.Namespace) -> int:
     from guidelube.controller.models import ModelSet
     from guidelube.controller.sdnotify import SdNotifier
     from guidelube.io.adapter import ModbusIO
-    from guidelube.state import StateStore
+    from guidelube.state import StateStore, open_for_controller
 
     config_path = Path(args.config)
     cfg = load_config(config_path)
@@ -139,8 +139,15 @@ def run_handler(args: argparse.Namespace) -> int:
     ctl: Controller | None = None
     store: StateStore | None = None
     try:
-        store = StateStore(db, reservoir_ml=cfg.pump.reservoir_ml,
-                           machine=cfg.machine.machine_id)
+        # never fatal: a state file that cannot be used gives an in-memory store, the
+        # maker's timer and storage_error (a damaged file is moved aside, kept)
+        store = open_for_controller(db, reservoir_ml=cfg.pump.reservoir_ml,
+                                    machine=cfg.machine.machine_id, at=clock.time())
+        if store.start_problem is not None:
+            store.raise_alarm(STORAGE_ALARM, printable_line(
+                f"{store.start_problem}; lubricating on the maker's timer"), clock.time())
+        else:  # judged again at start: one from before a restart ends with its cause
+            store.clear_alarm(STORAGE_ALARM, clock.time())
         arm_watchdogs(io, store, clock.time())
         rollout = start_rollout(cfg, clock, config_dir, store)
         overrides = {}
@@ -149,10 +156,11 @@ def run_handler(args: argparse.Namespace) -> int:
                 f = rollout.active_file(slot)
                 if f is not None:
                     overrides[slot] = f
-        models = ModelSet.load(cfg.models, config_dir, overrides)
+        models = ModelSet.load(cfg.models, config_dir, overrides,
+                               friction_levels_n=cfg.control.friction_levels_n)
         ctl = Controller(cfg, io, clock, store, models, mode=args.mode, commands=commands,
                          notifier=SdNotifier(), config_dir=config_dir, rollout=rollout)
-        link = _make_link(cfg, db, commands, ctl, clock, config_dir)
+        link = _make_link(cfg, store.shared_path, commands, ctl, clock, config_dir)
         ctl.link = link
         ctl.shutdown.install_signal_handlers()
         if cfg.hmi is not None:  # serving before READY; the page says "starting" until a poll
@@ -192,6 +200,7 @@ def _clock_step(text: str) -> tuple[float, float]:
 
 
 WATCHDOG_ALARM = "io_watchdog_not_armed"
+STORAGE_ALARM = "storage_error"
 
 
 def arm_watchdogs(io: Any, store: Any, now: float) -> list[Any]:
@@ -242,7 +251,14 @@ def _make_rollout(cfg: Any, clock: Any, config_dir: Path) -> Any | None:
         return q if q.is_absolute() else config_dir / q
 
     trust = TrustStore.from_dir(_path(cfg.mqtt.trust_store_dir))
+    from functools import partial
+
+    from guidelube.rollout import check_fis_model
+
+    # a rolled-out friction model must span this box's configured levels
+    check = partial(check_fis_model, friction_levels_n=cfg.control.friction_levels_n)
     return Rollout(_path(cfg.mqtt.rollout_dir), trust, machine_type=cfg.machine.machine_type,
+                   model_check=check,
                    trial_cycles=cfg.mqtt.trial_cycles, time=clock.time)
 
 
@@ -286,7 +302,7 @@ def _start_hmi(cfg: Any, ctl: Any, commands: Any, db: Path, config_dir: Path,
     return served
 
 
-def _make_link(cfg: Any, db: Path, commands: Any, handler: Any, clock: Any,
+def _make_link(cfg: Any, db: str | Path, commands: Any, handler: Any, clock: Any,
                config_dir: Path) -> Any | None:
     if cfg.mqtt is None or not getattr(cfg.mqtt, "host", None):
         return None

@@ -77,6 +77,23 @@ class Config(Section):
             )
         return self
 
+    @model_validator(mode="after")
+    def _min_off_below_every_pause(self) -> Config:
+        # the relay guard refuses an ON sooner than min_off_s after the last OFF: a pause
+        # at or below it would make every cycle's pump phase a refused one
+        pauses = (("[control] pause_s", self.control.pause_s),
+                  ("[control] ordinary_off_s", self.control.ordinary_off_s))
+        for where, pause in pauses:
+            if self.pump.min_off_s >= pause:
+                raise PydanticCustomError(
+                    "min_off_pause",
+                    "[pump] min_off_s = {min_off}: must be below every pause ({where} = "
+                    "{pause}), or the relay guard refuses the pump phase after it",
+                    {"min_off": f"{self.pump.min_off_s:g}", "where": where,
+                     "pause": f"{pause:g}"},
+                )
+        return self
+
 
 def format_validation_error(source: str, exc: ValidationError) -> str:
     """One line per problem: `file [section] key = value: reason`."""

@@ -7,8 +7,13 @@ unchecked, `run` refuses it).
 - every role names a signal of `[io.signals]`;
 - of the right kind: outputs (`pump_relay`, `alarm_output`) are coils the box can switch,
   switches (`pressure_switch`, `low_level`, `plc_cutting`) are bits, the others numbers;
-- the outputs are distinct, and no other role reads an output (`alarm_output` can never be
-  the pump relay: it would switch the pump outside the relay guard);
+- one coil, one role: the outputs are compared by where they land on the wire (the bus
+  endpoint: TCP host and port or serial device; the unit id; the function; the address),
+  not by name, so an alarm output that is the pump's relay coil reached another way (a
+  second signal on its channel, a raw `function = "coil"` signal on its address, a second
+  bus to the same host and port) is refused like the pump relay named twice; no other role
+  reads an output's coil either (`alarm_output` on the pump relay would switch the pump
+  outside the relay guard);
 - a temperature is named once;
 - a module holding an output whose communication watchdog the box arms has a
   `watchdog_timeout_s` of at least three poll periods (the loop's or the device's signals',
@@ -17,9 +22,11 @@ unchecked, `run` refuses it).
 
 from __future__ import annotations
 
+import os
 from typing import Literal
 
 from guidelube.config import Config
+from guidelube.config.io import TcpBus
 from guidelube.errors import ConfigError
 
 Kind = Literal["output", "bit", "number"]
@@ -48,6 +55,51 @@ def signal_kind(cfg: Config, name: str) -> Kind:
     if sig.function == "coil":
         return "output"
     return "bit" if sig.resolved_data_type == "bool" else "number"
+
+
+# a TCP endpoint by another name for the same host
+_LOOPBACK_NAMES = {"localhost": "127.0.0.1", "ip6-localhost": "::1", "0.0.0.0": "127.0.0.1"}
+Landing = tuple[str, str, int, int, str, int]
+
+
+def landing(cfg: Config, name: str) -> Landing:
+    """Where a signal lands on the wire: (bus kind, endpoint, port, unit id, function,
+    address). Two signals with the same landing are the same coil or register, whatever
+    their names, their devices' names or their buses' names."""
+    sig = cfg.io.signals[name]
+    dev = cfg.io.devices[sig.device]
+    bus = cfg.io.buses[dev.bus]
+    if isinstance(bus, TcpBus):
+        host = bus.host.strip().lower().rstrip(".")
+        kind, endpoint, port = "tcp", _LOOPBACK_NAMES.get(host, host), bus.port
+    else:
+        kind, endpoint, port = "rtu", os.path.realpath(bus.port), 0
+    if sig.channel is not None:
+        assert dev.profile is not None  # checked by IoConfig
+        ch = cfg.io.profile(dev.profile).resolve(sig.group, sig.channel, sig.input_range)
+        function, address = str(ch.function), ch.address
+    else:
+        assert sig.function is not None and sig.address is not None  # checked by SignalConfig
+        function, address = str(sig.function), sig.address
+    return kind, endpoint, port, dev.device_id, function, address
+
+
+def same_coil(cfg: Config, a: str, b: str) -> bool:
+    """True when signals `a` and `b` land on the same coil or register (see `landing`)."""
+    if a == b:
+        return True
+    if a not in cfg.io.signals or b not in cfg.io.signals:
+        return False
+    try:
+        return landing(cfg, a) == landing(cfg, b)
+    except Exception:  # noqa: BLE001 - a signal that cannot be resolved is refused elsewhere
+        return False
+
+
+def _where_it_lands(cfg: Config, name: str) -> str:
+    kind, endpoint, port, unit, function, address = landing(cfg, name)
+    at = f"{endpoint}:{port}" if kind == "tcp" else endpoint
+    return f"{at} unit {unit} {function} {address}"
 
 
 def controller_problems(cfg: Config) -> list[str]:
@@ -83,13 +135,28 @@ def controller_problems(cfg: Config) -> list[str]:
         elif want == "number" and kind != "number":
             out.append(f"{where(role, name)}: must be a measured number, not {_a(kind)}")
     outputs = {getattr(roles, r): r for r in OUTPUT_ROLES if getattr(roles, r)}
+    resolved = [n for n in outputs if n in kinds]
     if roles.alarm_output and roles.alarm_output == roles.pump_relay:
         out.append(f"{where('alarm_output', roles.alarm_output)}: must not be the pump relay "
                    "(an alarm would switch the pump outside the relay guard)")
+    elif roles.alarm_output in resolved and roles.pump_relay in resolved and \
+            same_coil(cfg, roles.alarm_output, roles.pump_relay):
+        out.append(f"{where('alarm_output', roles.alarm_output)}: lands on the pump relay's "
+                   f"coil ({_where_it_lands(cfg, roles.pump_relay)}, signal "
+                   f"{roles.pump_relay}): one coil, one role (an alarm would switch the pump "
+                   "outside the relay guard)")
     for role, name in named:
-        if role not in OUTPUT_ROLES and name in outputs:
+        if role in OUTPUT_ROLES or name not in kinds:
+            continue
+        if name in outputs:
             out.append(f"{where(role, name)}: is the {outputs[name]} output; outputs are "
                        "written only by their own role")
+            continue
+        for output in resolved:
+            if same_coil(cfg, name, output):
+                out.append(f"{where(role, name)}: lands on the {outputs[output]} coil "
+                           f"({_where_it_lands(cfg, output)}, signal {output}): one coil, "
+                           "one role")
     seen: set[str] = set()
     for n in roles.temperatures:
         if n in seen:

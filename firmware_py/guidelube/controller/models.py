@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -130,8 +131,13 @@ class ModelSet:
         cfg: ModelsConfig,
         config_dir: Path | None = None,
         overrides: dict[str, Path] | None = None,
+        *,
+        friction_levels_n: Sequence[float] | None = None,
     ) -> ModelSet:
-        """overrides: slot -> file that replaces the configured one (a rolled-out model)."""
+        """overrides: slot -> file that replaces the configured one (a rolled-out model).
+        friction_levels_n: the configured levels ([control]; the source's when not given)
+        a friction model's predictions must span (guidelube.fis.plausible): a model that
+        is not plausible is not used, as one that does not load."""
         out = cls()
         for slot in SLOT_ROLES:
             spec = getattr(cfg, slot)
@@ -142,8 +148,15 @@ class ModelSet:
             out.specs[slot] = str(path)
             try:
                 from guidelube.fis import load_fis
+                from guidelube.fis.plausible import plausibility_problem
 
-                out.predictors[slot] = Predictor(slot, str(path), load_fis(path))
+                predictor = Predictor(slot, str(path), load_fis(path))
+                problem = plausibility_problem(predictor.model, friction_levels_n,
+                                               predictor.evaluator, excursion=False)
+                if problem is not None:
+                    out.errors[slot] = printable_line(f"{path}: not plausible: {problem}")
+                    continue
+                out.predictors[slot] = predictor
             except GuidelubeError as exc:
                 out.errors[slot] = printable_line(str(exc))
             except ImportError as exc:  # the evaluator is not installed on this box

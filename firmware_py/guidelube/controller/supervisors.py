@@ -156,20 +156,29 @@ class SignalSupervisor(Supervisor):
             else:
                 host.clear(code)
         bad = [problem for n in self.temperatures if (problem := p.problems.get(n))]
-        message = "temperature " + "; ".join(bad) if bad else ""
-        if message != self._temperature_message:
-            host.clear("sensor_temperature")  # a new message when the set changes
-            if message:
-                host.alarm("sensor_temperature", message)
-            self._temperature_message = message
+        self._temperature_message = _judge(
+            host, "sensor_temperature", "temperature " + "; ".join(bad) if bad else "",
+            self._temperature_message)
         faults = [problem for n in self.loops
                   if (problem := p.problems.get(n)) and f"{n} loop_fault" in problem]
-        loop_message = "4-20 mA loop " + "; ".join(faults) if faults else ""
-        if loop_message != self._loop_message:
-            host.clear("sensor_loop")
-            if loop_message:
-                host.alarm("sensor_loop", loop_message)
-            self._loop_message = loop_message
+        self._loop_message = _judge(
+            host, "sensor_loop", "4-20 mA loop " + "; ".join(faults) if faults else "",
+            self._loop_message)
+
+
+def _judge(host: SupervisorHost, code: str, message: str, last: str) -> str:
+    """An alarm is a judgement, not a memory: judged again at every poll from this poll's
+    signals. No problem: cleared (also one restored from before a restart, which this
+    process never raised); a new problem set: cleared and raised again with the new
+    message; the same one: raised (a no-op while it is active). Returns the message."""
+    if not message:
+        host.clear(code)
+    elif message != last:
+        host.clear(code)
+        host.alarm(code, message)
+    else:
+        host.alarm(code, message)
+    return message
 
 
 # -- untrusted inputs -------------------------------------------------------------------

@@ -262,7 +262,9 @@ class Outbox:
     ) -> None:
         self.db_path = str(db_path)
         self._lock = threading.Lock()
-        self._conn = sqlite3.connect(self.db_path, timeout=30.0, check_same_thread=False)
+        # a "file:" URI is the controller's in-memory state (its file unusable at start)
+        self._conn = sqlite3.connect(self.db_path, timeout=30.0, check_same_thread=False,
+                                     uri=self.db_path.startswith("file:"))
         self._conn.execute("PRAGMA journal_mode=WAL")
         # An ack is a deletion: losing it on power cut means a duplicate, never a loss, so
         # NORMAL is enough here; the controller's enqueue commits use FULL.

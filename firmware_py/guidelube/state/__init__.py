@@ -4,8 +4,9 @@ from guidelube.state.store import (
     CycleEnd,
     StateStore,
     local_day,
+    open_for_controller,
     open_readonly,
     reservoir_forecast,
 )
 
-__all__ = ["CycleEnd", "StateStore", "local_day", "open_readonly", "reservoir_forecast"]
+__all__ = ["CycleEnd", "StateStore", "local_day", "open_for_controller", "open_readonly", "reservoir_forecast"]

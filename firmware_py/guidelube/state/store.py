@@ -25,6 +25,7 @@ import json
 import logging
 import sqlite3
 import time as _time
+import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -132,6 +133,10 @@ CREATE INDEX IF NOT EXISTS cuts_time ON cuts (started_at);
 """
 
 
+class DamagedStateFile(DataFileError):
+    """A state database SQLite cannot read as one (garbage, truncated, malformed)."""
+
+
 @dataclass(frozen=True)
 class CycleEnd:
     """Everything a finished pump cycle changes, written in one transaction."""
@@ -158,18 +163,32 @@ def _outbox() -> Any | None:
 class StateStore:
     def __init__(
         self, path: str | Path, *, reservoir_ml: float = 4000.0, machine: str = "machine",
-        readonly: bool = False,
+        readonly: bool = False, start_problem: str | None = None,
     ) -> None:
         """The controller's store (creates and migrates the file), or with `readonly` a
         reader's (status, export): opened `mode=ro`, never migrated, never locked for writing,
-        so it can neither change the file nor make a running controller wait."""
+        so it can neither change the file nor make a running controller wait. With
+        `start_problem` (see `open_for_controller`): an in-memory store for a controller
+        whose file could not be used; `write_error` then says so for as long as it runs."""
         self.path = Path(path)
         self.machine = machine
         self.readonly = readonly
         self._pending: list[tuple[str, Callable[[], Any]]] = []
-        self.write_error: str | None = None  # why writes are being kept, while they are
+        self._write_error: str | None = None  # why writes are being kept, while they are
+        # why this store runs in memory (its file could not be used at start), or None
+        self.start_problem: str | None = start_problem
+        # what the MQTT link's outbox connects to: the file, or the shared in-memory db
+        self.shared_path: str = str(self.path)
         try:
-            if readonly:
+            if start_problem is not None:
+                # the file could not be used: the same schema in a shared in-memory
+                # database (the link's outbox connects to it by name), lost at exit
+                self.shared_path = f"file:guidelube-state-{uuid.uuid4().hex}?mode=memory&cache=shared"
+                self.conn = sqlite3.connect(self.shared_path, uri=True, isolation_level=None,
+                                            timeout=10.0, check_same_thread=False)
+                self.conn.row_factory = sqlite3.Row
+                self._migrate(reservoir_ml)
+            elif readonly:
                 # a WAL reader takes no lock a writer waits for; the URI mode makes every
                 # write fail instead of silently creating or migrating something
                 self.conn = sqlite3.connect(
@@ -189,14 +208,23 @@ class StateStore:
                 self.conn.execute("PRAGMA synchronous=FULL")
                 self.conn.execute("PRAGMA foreign_keys=ON")
                 self._migrate(reservoir_ml)
+                self._check_integrity()
             # active alarm codes, so that the loop's per-tick "clear if raised" costs no I/O
             self._active = {
                 str(r[0]) for r in self.conn.execute(
                     "SELECT code FROM alarms WHERE cleared_at IS NULL")
             }
-        except sqlite3.DatabaseError as exc:
+        except DataFileError:
+            self._close_quietly()
+            raise
+        except sqlite3.OperationalError as exc:  # cannot open, read-only, disk full, locked
+            self._close_quietly()
             raise DataFileError(f"{self.path}: cannot open state database: {exc}") from None
+        except sqlite3.DatabaseError as exc:  # not a database, malformed: the file is damaged
+            self._close_quietly()
+            raise DamagedStateFile(f"{self.path}: cannot open state database: {exc}") from None
         except OSError as exc:
+            self._close_quietly()
             raise DataFileError(f"{self.path}: cannot open state database: {exc}") from None
         self._outbox = _outbox()
         if self._outbox is not None and not readonly:
@@ -204,6 +232,15 @@ class StateStore:
             self._outbox.create_schema(self.conn)
 
     # -- plumbing -----------------------------------------------------------------------
+    def _close_quietly(self) -> None:
+        """A connection opened before the start failed: closed, so nothing holds the file."""
+        conn = getattr(self, "conn", None)
+        if conn is not None:
+            try:
+                conn.close()
+            except sqlite3.Error:
+                pass
+
     def _stored_version(self) -> int | None:
         try:
             row = self.conn.execute(
@@ -222,6 +259,14 @@ class StateStore:
         if self._stored_version() is None:
             raise DataFileError(f"{self.path}: not a guidelube state database (no schema "
                                 "version); nothing was changed")
+
+    def _check_integrity(self) -> None:
+        """A file SQLite opens may still be damaged where no query of the start reaches (a
+        file truncated to half): a quick check reads every page once, at start only."""
+        row = self.conn.execute("PRAGMA quick_check(1)").fetchone()
+        if row is None or str(row[0]).lower() != "ok":
+            raise sqlite3.DatabaseError(
+                f"database disk image is malformed ({row[0] if row else 'no answer'})")
 
     def _migrate(self, reservoir_ml: float) -> None:
         self._stored_version()
@@ -291,17 +336,30 @@ class StateStore:
 
     def _failed(self, what: str, exc: BaseException) -> None:
         message = f"{what}: {exc}"
-        if self.write_error is None:
+        if self._write_error is None:
             log.error("%s: state database write failed (%s); keeping changes in memory "
                       "until it works again", self.path, message)
         self.write_error = message
+
+    @property
+    def write_error(self) -> str | None:
+        """Why changes are not reaching the state file: a write failing now, or (for the
+        whole run) the reason the file could not be used at start."""
+        return self._write_error if self._write_error is not None else self.start_problem
+
+    @write_error.setter
+    def write_error(self, value: str | None) -> None:
+        self._write_error = value
 
     @property
     def pending_writes(self) -> int:
         return len(self._pending)
 
     def flush(self) -> bool:
-        """Write what was kept while storage failed, in order. True when nothing is left."""
+        """Write what was kept while storage failed, in order. True when nothing is left
+        and the state reaches its file (an in-memory store never does)."""
+        if self.start_problem is not None:
+            return False
         while self._pending:
             what, run = self._pending[0]
             try:
@@ -312,10 +370,10 @@ class StateStore:
                 self.write_error = f"{what}: {exc}"
                 return False
             self._pending.pop(0)
-        if self.write_error is not None:
+        if self._write_error is not None:
             log.warning("%s: state database writes work again; kept changes written",
                         self.path)
-        self.write_error = None
+        self._write_error = None
         return True
 
     def _enqueue(self, kind: str, payload: dict[str, Any]) -> int | None:
@@ -654,6 +712,45 @@ def reading(path: str | Path) -> Iterator[None]:
             f"{path}: state database is damaged ({exc}); keep a copy and restore or move it "
             "aside (the controller then starts a new one)"
         ) from None
+
+
+# the sidecar files of a WAL database, moved aside with it
+_SIDECARS = ("-wal", "-shm")
+
+
+def open_for_controller(
+    path: str | Path, *, reservoir_ml: float = 4000.0, machine: str = "machine",
+    at: float | None = None,
+) -> StateStore:
+    """The controller's store. Nothing about storage is fatal at start: a file that cannot
+    be opened, read or written (garbage, a file truncated to half, a read-only remount, a
+    full disk) gives an in-memory store whose `start_problem` says why; the controller then
+    runs on the maker's timer with `storage_error` raised (the store's `write_error` says
+    so for the whole run). A damaged file is moved aside first (kept for analysis, as
+    `NAME.damaged-YYYYmmdd-HHMMSS`), so the next start begins a new one."""
+    p = Path(path)
+    try:
+        return StateStore(p, reservoir_ml=reservoir_ml, machine=machine)
+    except DamagedStateFile as exc:
+        problem = str(exc)
+        stamp = _time.strftime("%Y%m%d-%H%M%S",
+                               _time.localtime(at if at is not None else _time.time()))
+        aside = p.with_name(f"{p.name}.damaged-{stamp}")
+        try:
+            p.replace(aside)
+            for suffix in _SIDECARS:
+                side = p.with_name(p.name + suffix)
+                if side.exists():
+                    side.replace(aside.with_name(aside.name + suffix))
+        except OSError as err:
+            problem += f"; not moved aside ({err.strerror})"
+        else:
+            problem += f"; moved aside to {aside.name} (kept), the next start begins a new one"
+    except DataFileError as exc:
+        problem = str(exc)
+    problem += "; running on an in-memory state (not kept at exit)"
+    log.error("%s", problem)
+    return StateStore(p, reservoir_ml=reservoir_ml, machine=machine, start_problem=problem)
 
 
 def open_readonly(path: str | Path) -> StateStore:

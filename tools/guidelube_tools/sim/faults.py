@@ -13,12 +13,20 @@
     slow-replies:DEVICE[:SECONDS]  that device replies after SECONDS (default 2.0, longer
                                    than the usual 1 s timeout)
     garbage-values:DEVICE          that device's registers hold pseudo-random words
+    signal-value:SIGNAL:VALUE      that signal reads VALUE (engineering units; 0/1 for a
+                                   switch) with good quality whatever the machine does: a
+                                   clamp fallen off (0 A), a transducer without supply, a
+                                   switch stuck (issue 21: a fault nobody named)
+    module-restart:DEVICE          that Modbus module restarts (power dip, firmware reset):
+                                   its outputs go to 0 and its watchdog comes back stopped
+                                   and cleared, as after power-up; an event, not a state
 
 A spec is NAME or NAME:ARG[:ARG]. Unknown names or bad arguments are one-line errors.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -34,8 +42,12 @@ FAULT_NAMES = (
     "device-offline",
     "slow-replies",
     "garbage-values",
+    "signal-value",
+    "module-restart",
 )
-_NEEDS_DEVICE = ("device-offline", "slow-replies", "garbage-values")
+_NEEDS_DEVICE = ("device-offline", "slow-replies", "garbage-values", "module-restart")
+# faults that happen once when injected and are not kept active
+EVENT_FAULTS = ("module-restart",)
 DEFAULT_SLOW_S = 2.0
 DEFAULT_OPEN_TC = "temp_tc"
 
@@ -44,7 +56,8 @@ DEFAULT_OPEN_TC = "temp_tc"
 class Fault:
     name: str
     target: str | None = None  # a device name or a signal name
-    seconds: float | None = None  # slow-replies: seconds; loop-current: milliamperes
+    # slow-replies: seconds; loop-current: milliamperes; signal-value: the value read
+    seconds: float | None = None
 
     @property
     def spec(self) -> str:
@@ -82,6 +95,16 @@ def parse_fault(spec: str) -> Fault:
             if not 0 <= ma <= 30:
                 raise InputError(f"fault {spec!r}: MA must be within 0..30")
         return Fault(name, args[0], ma)
+    if name == "signal-value":
+        if len(args) != 2 or not args[0] or not args[1]:
+            raise InputError(f"fault {spec!r}: give signal-value:SIGNAL:VALUE")
+        try:
+            value = float(args[1])
+        except ValueError:
+            raise InputError(f"fault {spec!r}: VALUE must be a number") from None
+        if not math.isfinite(value):
+            raise InputError(f"fault {spec!r}: VALUE must be a finite number")
+        return Fault(name, args[0], value)
     if not args or not args[0]:
         raise InputError(f"fault {spec!r}: give {name}:DEVICE")
     if name == "slow-replies":
@@ -137,6 +160,12 @@ class FaultSet:
     def get(self, name: str, target: str | None = None) -> Fault | None:
         with self._lock:
             return self._faults.get((name, target))
+
+    def forced_values(self) -> dict[str, float]:
+        """signal -> the value a signal-value fault makes it read."""
+        with self._lock:
+            return {t: f.seconds for (n, t), f in self._faults.items()
+                    if n == "signal-value" and t is not None and f.seconds is not None}
 
     def targets(self, name: str) -> set[str]:
         with self._lock:

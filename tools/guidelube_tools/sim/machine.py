@@ -20,6 +20,10 @@ from guidelube_tools.sim.lathe import Lathe, LatheParams, Signals
 from guidelube_tools.sim.pump import PumpParams, PumpUnit
 from guidelube_tools.sim.schedule import Job, Schedule, default_schedule
 
+# signals that are switches: a signal-value fault's VALUE is their state
+_SWITCHES = frozenset({"pump_relay", "pressure_switch", "low_level_switch", "alarm_output",
+                       "cutting"})
+
 
 @dataclass(frozen=True)
 class MachineSnapshot:
@@ -158,7 +162,15 @@ class Machine:
                 "cutting": sig.cutting,
                 "ambient_temp": self.lathe.params.ambient_c,
                 "pump_current": self.pump.motor_current_a,
-            }
+            } | self._forced()
+
+    def _forced(self) -> dict[str, float | bool]:
+        """What signal-value faults make signals read, whatever the machine does (a
+        switch's VALUE is its state: nonzero closed)."""
+        out: dict[str, float | bool] = {}
+        for name, v in self.faults.forced_values().items():
+            out[name] = bool(v) if name in _SWITCHES else v
+        return out
 
     def state(self) -> dict[str, Any]:
         """Everything a test or an operator may want to see (JSON-serialisable)."""

@@ -233,12 +233,13 @@ class SimServer:
         self._error: BaseException | None = None
         self.port: int | None = None
         self.requests = 0
+        self.module_restarts: dict[str, int] = {}  # device -> restarts (module-restart)
         self._pty_fds: list[int] = []
 
     # ---- Python API ---------------------------------------------------------------
     def inject(self, fault: str | Fault) -> Fault:
         f = parse_fault(fault) if isinstance(fault, str) else fault
-        if f.name in ("device-offline", "slow-replies", "garbage-values"):
+        if f.name in ("device-offline", "slow-replies", "garbage-values", "module-restart"):
             if f.target not in self.by_name:
                 raise InputError(
                     f"fault {f.spec!r}: no device {f.target!r} "
@@ -266,10 +267,30 @@ class SimServer:
                 raise InputError(
                     f"fault {f.spec!r}: {f.target} is not on a current (mA) input range"
                 )
+        if f.name == "signal-value":
+            if not any(dm.points_of(f.target or "") for dm in self.maps):
+                raise InputError(f"fault {f.spec!r}: no signal {f.target!r} is served")
         with self.machine.lock:
             self.machine.advance_to(self.clock.time())
-            self.faults.add(f)
+            if f.name == "module-restart":
+                self._restart_module(self.by_name[f.target or ""])
+            else:
+                self.faults.add(f)
         return f
+
+    def _restart_module(self, dm: DeviceMap) -> None:
+        """The module restarts (an event): outputs to 0, watchdog stopped and cleared."""
+        self._watchdogs[dm.name] = _Watchdog(dm)
+        self._coils[dm.name].clear()
+        for p in dm.points:
+            if p.signal == "pump_relay":
+                self.machine.pump.set_relay(False)
+            elif p.signal == "alarm_output":
+                self.machine.set_alarm_output(False)
+        if dm.name == self._relay_device:
+            self.machine.relay_deadline = None
+        self.module_restarts[dm.name] = self.module_restarts.get(dm.name, 0) + 1
+        log.info("module %s restarted: outputs off, watchdog stopped", dm.name)
 
     def clear(self, fault: str | Fault | None = None) -> bool:
         with self.machine.lock:
