@@ -163,8 +163,11 @@ def run_handler(args: argparse.Namespace) -> int:
         link = _make_link(cfg, store.shared_path, commands, ctl, clock, config_dir)
         ctl.link = link
         ctl.shutdown.install_signal_handlers()
+        hmi = None
         if cfg.hmi is not None:  # serving before READY; the page says "starting" until a poll
-            _start_hmi(cfg, ctl, commands, db, config_dir, clock)
+            hmi = _start_hmi(cfg, ctl, commands, db, config_dir, clock)
+        if cfg.scada is not None and cfg.scada.modbus_listen:
+            _start_scada(cfg, ctl, db, clock, hmi)
         ctl.start()
         if link is not None:
             link.start()
@@ -300,6 +303,36 @@ def _start_hmi(cfg: Any, ctl: Any, commands: Any, db: Path, config_dir: Path,
     else:
         ctl.store.clear_alarm("hmi_unavailable", now)
     return served
+
+
+def _start_scada(cfg: Any, ctl: Any, db: str | Path, clock: Any, hmi: Any | None) -> Any | None:
+    """The read-only Modbus face ([scada]) on its own threads, from the web page's snapshot
+    (its own when there is no web page). A port it cannot bind is logged and alarmed as
+    scada_unavailable; the controller runs on without it."""
+    from guidelube.scada.server import ScadaServer
+
+    log = logging.getLogger("guidelube.scada")
+    if hmi is not None:
+        box = hmi.ctx.box
+    else:
+        from guidelube.hmi.snapshot import SnapshotBox
+
+        box = SnapshotBox()
+        ctl.tick_observers.append(box.publish)
+    server = ScadaServer(cfg.scada, box.latest, db, low_ml=cfg.pump.reservoir_low_ml,
+                         wall=clock.time)
+    now = clock.time()
+    try:
+        host, port = server.start()
+    except OSError as exc:
+        log.error("Modbus face not served on %s: %s", cfg.scada.modbus_listen, exc)
+        ctl.store.raise_alarm("scada_unavailable",
+                              f"Modbus face not served on {cfg.scada.modbus_listen}: {exc}", now)
+        return None
+    ctl.shutdown.add("scada", server.close)
+    ctl.store.clear_alarm("scada_unavailable", now)
+    log.info("Modbus face (read-only) on %s:%s, unit %d", host, port, cfg.scada.unit_id)
+    return server
 
 
 def _make_link(cfg: Any, db: str | Path, commands: Any, handler: Any, clock: Any,

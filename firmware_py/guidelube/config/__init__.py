@@ -31,6 +31,7 @@ from guidelube.config.controller import (
 from guidelube.config.hmi import HmiConfig
 from guidelube.config.io import IoConfig
 from guidelube.config.mqtt import MqttConfig
+from guidelube.config.scada import ScadaConfig
 from guidelube.errors import ConfigError
 from guidelube.limits import MAX_CONFIG_BYTES
 
@@ -50,6 +51,8 @@ class Config(Section):
     """The MQTT broker; absent: the box runs with no broker."""
     hmi: HmiConfig | None = None
     """The local web page; absent: the box serves no web page."""
+    scada: ScadaConfig | None = None
+    """A read-only Modbus TCP server for SCADA; absent: none."""
     # controller part: sections defined in config/controller.py
     pump: PumpConfig = Field(default_factory=PumpConfig)
     """The pump unit: relay limits, pressure alarm, reservoir."""
