@@ -127,22 +127,29 @@ def test_a_scada_reads_what_status_shows_and_cannot_write(box: Any) -> None:
                 break
             assert time.monotonic() < deadline, v
             time.sleep(0.5)
-        # what status shows, read between two identical reads of the counters
-        for _ in range(20):
+        # what status shows, read between two identical reads (a cycle that ends or an
+        # alarm that changes in between makes another try)
+        def facts(v: dict[str, Any]) -> tuple[Any, ...]:
+            return (round(v["oil_total_ml"] * 10), v["cycles_total"], v["alarms"],
+                    v["alarm_count"], v["mode"])  # oil in tenths of a ml, as served
+
+        def status_facts(st: dict[str, Any]) -> tuple[Any, ...]:
+            total = st["counters"]["total"]["all"]
+            codes = {a["code"] for a in st["active_alarms"]}
+            return (round(total["oil_ml"] * 10), total["cycles"], registers.alarm_bits(codes),
+                    len(codes), registers.MODES[st["mode"]])
+
+        seen = []
+        for _ in range(40):
             before = _read(client, 4)
             st = _status(db)
             after = _read(client, 3)  # the holding mirror
-            if (before["oil_total_ml"], before["cycles_total"]) == (
-                    after["oil_total_ml"], after["cycles_total"]):
+            seen.append((facts(before), status_facts(st), facts(after)))
+            if facts(before) == facts(after) == status_facts(st):
                 break
             time.sleep(0.3)
-        total = st["counters"]["total"]["all"]
-        assert after["cycles_total"] == total["cycles"]
-        assert after["oil_total_ml"] == pytest.approx(total["oil_ml"], abs=0.05)
-        assert after["mode"] == registers.MODES[st["mode"]]
-        codes = {a["code"] for a in st["active_alarms"]}
-        assert after["alarms"] == registers.alarm_bits(codes)
-        assert after["alarm_count"] == len(codes)
+        else:
+            pytest.fail(f"the Modbus face never agreed with status: {seen[-3:]}")
         assert after["table_version"] == registers.TABLE_VERSION
         assert after["ticks"] > 0 and after["phase"] in registers.PHASES.values()
         # writes are refused with exception 1, the table's end with 2
