@@ -302,20 +302,193 @@ def test_every_value_on_the_pages_is_escaped():
                                                       for v in a.values())
 
 
-def test_connections_beyond_max_clients_are_answered_503_at_once(tmp_path: Path):
-    server, loop, port = _server(tmp_path, max_clients=2, request_timeout_s=30)
-    held = [socket.create_connection(("127.0.0.1", port)) for _ in range(2)]
+def _fake_snapshot(server: Any) -> None:
+    """A snapshot as the loop would publish one (the tests here run no controller)."""
+    from types import MappingProxyType
+
+    server.ctx.box._latest = MappingProxyType({"time": time.time(), "mode": "smart",
+                                               "alarm_codes": [], "signals": {}})
+
+
+def _closed_by_server(s: socket.socket, timeout_s: float = 5.0) -> bool:
+    """True when the server closes `s` (after whatever answer it sends) within timeout_s."""
+    s.settimeout(timeout_s)
     try:
-        time.sleep(0.2)  # the two are taken by their threads (nothing to wait for here)
-        t0 = time.monotonic()
-        status, headers, _ = request(port, "GET", "/api/state")
-        assert status == 503 and headers.get("retry-after") == "1"
-        assert time.monotonic() - t0 < 5
+        while s.recv(65536):
+            pass
+        return True
+    except ConnectionResetError:
+        return True
+    except TimeoutError:
+        return False
+
+
+def test_held_connections_beyond_max_clients_make_room_for_a_new_request(tmp_path: Path):
+    server, loop, port = _server(tmp_path, max_clients=2, request_timeout_s=30)
+    _fake_snapshot(server)
+    held = [socket.create_connection(("127.0.0.1", port)) for _ in range(2)]
+    held[1].sendall(b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: a")  # trickling
+    kept: list[http.client.HTTPConnection] = []
+    try:
+        time.sleep(0.2)
+        for _ in range(3):  # each new one closes the oldest held or idle one
+            kept.append(http.client.HTTPConnection("127.0.0.1", port, timeout=10))
+            kept[-1].request("GET", "/api/state")
+            r = kept[-1].getresponse()
+            assert r.status == 200 and r.read()
+        assert _closed_by_server(held[0]) and _closed_by_server(held[1])
     finally:
         for s in held:
             s.close()
+        for c in kept:
+            c.close()
         loop.stop()
         server.close()
+
+
+def test_one_address_holding_its_connections_cannot_take_another_address_s(tmp_path: Path):
+    server, loop, port = _server(tmp_path, max_connections_per_client=3)
+    _fake_snapshot(server)
+    other = socket.create_connection(("127.0.0.1", port), source_address=("127.0.0.3", 0))
+    hog = [socket.create_connection(("127.0.0.1", port), source_address=("127.0.0.2", 0))
+           for _ in range(3)]
+    try:
+        time.sleep(0.2)
+        # the hog's fourth closes the hog's oldest, not the other address's connection
+        assert request(port, "GET", "/api/state", source="127.0.0.2")[0] == 200
+        assert _closed_by_server(hog[0])
+        other.sendall(b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        other.settimeout(5)
+        assert other.recv(12) == b"HTTP/1.1 200"
+    finally:
+        for s in [other, *hog]:
+            s.close()
+        loop.stop()
+        server.close()
+
+
+def test_keep_alive_serves_several_requests_on_one_connection_http_1_0_closes(hmi):
+    server, _, port = hmi
+    _fake_snapshot(server)
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        for path in ("/api/state", "/static/app.js", "/", "/api/state"):
+            conn.request("GET", path)
+            r = conn.getresponse()
+            r.read()
+            assert r.status == 200 and r.getheader("Connection") is None, path
+        first = conn.sock
+        conn.request("HEAD", "/api/state")
+        r = conn.getresponse()
+        assert r.status == 200 and int(r.getheader("Content-Length")) > 0 and r.read() == b""
+        assert conn.sock is first  # the same connection all along
+    finally:
+        conn.close()
+    s = socket.create_connection(("127.0.0.1", port))
+    s.sendall(b"GET /api/state HTTP/1.0\r\n\r\n")
+    s.settimeout(5)
+    data = b""
+    while chunk := s.recv(65536):
+        data += chunk
+    s.close()
+    assert data.startswith(b"HTTP/1.1 200") and b"Connection: close\r\n" in data
+
+
+@pytest.mark.parametrize("head,status", [
+    (b"GET / HTTP/1.1\r\nX-Big: " + b"a" * 20000 + b"\r\n\r\n", 431),
+    (b"POST /login HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\n\r\n", 411),
+    (b"POST /login HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 99999\r\n\r\n", 413),
+    (b"GET / HTTP/1.1\r\nHost: a\r\nHost: 127.0.0.1\r\n\r\n", 400),
+    (b"GET / HTTP/1.1\r\n\r\n", 400),
+    (b"GET /\r\n\r\n", 400),
+], ids=["header-too-large", "chunked", "body-too-large", "two-hosts", "no-host", "http-0.9"])
+def test_malformed_requests_are_refused_before_a_handler_runs(hmi, head, status):
+    _, loop, port = hmi
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(head)
+        s.settimeout(5)
+        assert s.recv(12) == f"HTTP/1.1 {status}".encode()
+        assert _closed_by_server(s)
+    assert loop.calls == []
+
+
+def test_a_host_the_page_is_not_served_under_gets_421_before_anything(tmp_path: Path):
+    server, loop, port = _server(tmp_path, server_names=["lathe-7.plant.example"])
+    _fake_snapshot(server)
+    try:
+        cookie, csrf = session(port)
+        for host in ("evil.example", "evil.example:80", f"evil.example:{port}", "10.0.0.1",
+                     "127.0.0.1.evil.example", "[::2]"):
+            status, _, body = request(port, "GET", "/api/state", headers={"Host": host})
+            assert status == 421, host
+            assert b"alarm_codes" not in body
+        # a DNS-rebound page posting with the operator's cookie: Host and Origin its own
+        status, reply = command(port, "mode", {"mode": "ordinary"}, cookie, csrf,
+                                Host="evil.example", Origin="http://evil.example")
+        assert status == 421 and not reply["ok"]
+        assert loop.calls == []
+        for host in (f"127.0.0.1:{port}", "localhost", f"LOCALHOST:{port}", f"[::1]:{port}",
+                     "lathe-7.plant.example:8080"):
+            assert request(port, "GET", "/api/state", headers={"Host": host})[0] == 200, host
+    finally:
+        loop.stop()
+        server.close()
+
+
+def test_a_wildcard_listen_allows_its_addresses_and_the_server_names_only(tmp_path: Path):
+    cfg = parse_config({"hmi": {"listen": "0.0.0.0:8080", "server_names": ["lathe-7"]}})
+    hosts, any_ip = cfg.hmi.allowed_hosts()
+    assert any_ip and "lathe-7" in hosts and "evil.example" not in hosts
+    with pytest.raises(ConfigError, match=r"server_names: 'evil example' is not a DNS name"):
+        parse_config({"hmi": {"server_names": ["evil example"]}}, "box.toml")
+
+
+def test_the_session_cookie_is_bound_to_the_host_it_logged_in_on(hmi):
+    server, loop, port = hmi
+    cookie, csrf = session(port)  # http.client sends Host: 127.0.0.1:PORT
+    assert command(port, "mode", {"mode": "shadow"}, cookie, csrf,
+                   Host=f"localhost:{port}")[0] == 401
+    _, _, page = request(port, "GET", "/actions", headers={"Cookie": cookie,
+                                                           "Host": f"localhost:{port}"})
+    assert b"csrf" not in page
+    assert command(port, "mode", {"mode": "shadow"}, cookie, csrf)[0] == 200
+    assert [c[0] for c in loop.calls] == ["mode"]
+
+
+def test_30_failed_logins_from_other_addresses_leave_a_new_address_able_to_log_in(
+        hmi, caplog):
+    _, _, port = hmi
+    caplog.set_level("WARNING", logger="guidelube.hmi")
+    for i in range(30):  # six addresses, five failures each: every one at its own limit
+        assert log_in(port, "wrong", source=f"127.0.0.{2 + i // 5}")[0] == 401
+    # the ceiling holds back the addresses that failed, even with the right password...
+    assert log_in(port, source="127.0.0.2")[0] == 429
+    # ... but not an address that has not failed: the operator logs in
+    status, headers = log_in(port, source="127.0.0.99")
+    assert status == 303 and headers["set-cookie"].startswith("guidelube_session=")
+    # a fresh address of the attacker gets one guess, then waits too
+    assert log_in(port, "wrong", source="127.0.0.100")[0] == 401
+    assert log_in(port, source="127.0.0.100")[0] == 429
+    text = caplog.text
+    assert "5 failed logins in a minute from 127.0.0.2: that address waits" in text
+    assert "30 failed logins in a minute (all addresses, 6 of them)" in text
+    assert text.count("failed login from") == 31
+
+
+def test_the_global_ceiling_lifts_for_an_address_once_its_failures_expire():
+    from guidelube.hmi.auth import GLOBAL_FAILURES_PER_MINUTE, Auth
+
+    now = [0.0]
+    auth = Auth("pw", idle_s=600, failures_per_minute=5, monotonic=lambda: now[0])
+    assert auth.login("10.0.0.1", "wrong") is None
+    now[0] = 30.0
+    for i in range(GLOBAL_FAILURES_PER_MINUTE):
+        assert auth.login(f"10.0.1.{i // 5}", "wrong") is None
+    assert auth.retry_after_s("10.0.0.1") == pytest.approx(30.0)  # its one failure at t=0
+    assert auth.retry_after_s("10.0.0.200") == 0.0
+    now[0] = 60.0
+    assert auth.retry_after_s("10.0.0.1") == 0.0
+    assert auth.retry_after_s("10.0.1.0") > 0
 
 
 def test_a_request_that_trickles_in_is_dropped_at_its_deadline(tmp_path: Path):
@@ -451,3 +624,92 @@ def test_a_tls_handshake_that_trickles_in_is_dropped_at_its_deadline(tmp_path: P
     finally:
         loop.stop()
         server.close()
+
+
+# -- secrets never in URLs, nor in any output ---------------------------------------------
+
+PLANTED = "hunter2-planted-7f3a"
+
+
+@pytest.mark.parametrize("url", [
+    f"mqtt://lathe:{PLANTED}@127.0.0.1:1883", f"mqtt://:{PLANTED}@127.0.0.1",
+    f"mqtts://lathe:{PLANTED}@broker.plant:8883", f"mqtt://lathe:a@{PLANTED}@127.0.0.1:1883",
+    f"mqtt://127.0.0.1:1883/?password={PLANTED}", f"mqtt://127.0.0.1:1883/#{PLANTED}",
+    "mqtt://lathe@127.0.0.1:1883",
+])
+def test_userinfo_in_the_mqtt_url_is_refused_in_one_line_that_never_repeats_it(
+        tmp_path: Path, url: str):
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "box.toml"
+    cfg.write_text(f'[machine]\nmachine_id = "lathe-1"\n[mqtt]\nurl = "{url}"\n'
+                   '[mqtt.tls]\nca_file = "ca.pem"\n' if url.startswith("mqtts")
+                   else f'[machine]\nmachine_id = "lathe-1"\n[mqtt]\nurl = "{url}"\n')
+    for argv in (["config", "check", str(cfg)], ["config", "check", "--json", str(cfg)],
+                 ["run", "--config", str(cfg)]):
+        r = subprocess.run([sys.executable, "-m", "guidelube.cli", *argv], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2, (argv, r.stdout, r.stderr)
+        assert PLANTED not in r.stdout + r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        if "@" in url:
+            assert ("box.toml [mqtt]: url \"" in r.stderr and "no username or password in "
+                    "the url: give them as [mqtt] username and password_file (or "
+                    "password_credential)" in r.stderr), r.stderr
+        else:
+            assert "nothing after host:port" in r.stderr, r.stderr
+
+
+@pytest.mark.timeout(120)
+def test_planted_passwords_are_in_no_output_of_config_check_status_the_page_or_the_log(
+        tmp_path: Path):
+    """The broker's password and the operator's, both inline in the config (the worst
+    place for them), searched for in everything the box prints or serves."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("guidelube_tools.sim.server")
+    from hmi_support import Rig
+    from mqtt_helpers import Broker
+
+    operator = "operator-planted-9c1d"
+    broker = Broker(tmp_path / "broker")
+    broker.start()
+    rig = Rig(tmp_path, speed=10.0, poll_period_s=0.5,
+              mqtt={"host": "127.0.0.1", "port": broker.port, "username": "lathe-1",
+                    "password": PLANTED})
+    del rig.hmi["password_file"]
+    rig.hmi["password"] = operator
+    outputs: dict[str, bytes] = {}
+    try:
+        rig.start()
+        port = rig.hmi_port
+        _, _, page = request(port, "GET", "/login")
+        token = re.search(rb'name=token value="([^"]+)"', page).group(1).decode()
+        status, headers, _ = request(
+            port, "POST", "/login", f"token={token}&next=/actions&password={operator}".encode(),
+            {"Content-Type": "application/x-www-form-urlencoded"})
+        assert status == 303
+        cookie = headers["set-cookie"].split(";")[0]
+        for path in ("/", "/now/fragment", "/api/state", "/history", "/actions",
+                     "/commissioning", "/commissioning/fragment", "/login", "/nope"):
+            status, headers, body = request(port, "GET", path, headers={"Cookie": cookie})
+            assert status in (200, 404), path
+            outputs[path] = body + json.dumps(headers).encode()
+        for argv in (["config", "check", str(rig.config)],
+                     ["config", "check", "--json", str(rig.config)],
+                     ["status", "--config", str(rig.config)],
+                     ["status", "--config", str(rig.config), "--json"]):
+            r = subprocess.run([sys.executable, "-m", "guidelube.cli", *argv],
+                               capture_output=True, timeout=60)
+            assert r.returncode == 0, (argv, r.stderr)
+            outputs[" ".join(argv[:2])] = r.stdout + r.stderr
+    finally:
+        rig.stop()
+        broker.stop()
+    outputs["the controller's log"] = rig.log().encode()
+    assert b'"password": "**********"' in outputs["config check"]
+    for where, text in outputs.items():
+        for secret in (PLANTED, operator):
+            assert secret.encode() not in text, f"{secret} in {where}"

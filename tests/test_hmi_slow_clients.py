@@ -4,6 +4,9 @@ client sends one byte per second, the loop's polls keep their period. The poll t
 the controller's own record: its telemetry, published once per poll (telemetry_period_s
 below the poll period), with the time of the poll in it, on a real Mosquitto.
 
+And 8 clients sending a byte a second (the request they never finish) do not starve the
+others: every normal request is answered 200 within 2 s while they trickle.
+
 And the page's failure is not the controller's: a port already taken leaves the controller
 lubricating with the hmi_unavailable alarm raised."""
 
@@ -99,6 +102,62 @@ def test_50_held_connections_and_a_one_byte_per_second_client_do_not_delay_the_p
         rig.stop()
         sub.stop()
         broker.stop()
+
+
+@pytest.mark.timeout(90)
+def test_8_clients_sending_a_byte_a_second_leave_api_state_answering_200_within_2_s(
+        tmp_path: Path) -> None:
+    import http.client
+
+    rig = Rig(tmp_path, speed=1.0, poll_period_s=0.5)  # the default [hmi] limits
+    stop = threading.Event()
+    sent = [0] * 8
+
+    def trickle(k: int) -> None:
+        s = socket.create_connection(("127.0.0.1", rig.hmi_port))
+        try:
+            for ch in b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: " + b"a" * 60:
+                s.sendall(bytes([ch]))
+                sent[k] += 1
+                if stop.wait(1.0):
+                    break
+        except OSError:  # dropped at its deadline
+            pass
+        finally:
+            s.close()
+
+    slow = [threading.Thread(target=trickle, args=(k,), daemon=True) for k in range(8)]
+    try:
+        rig.start()
+        for t in slow:
+            t.start()
+        wait_until(lambda: min(sent) >= 2, 10, "the 8 slow clients trickling")
+        answered: list[tuple[int, float]] = []
+        until = time.monotonic() + 8.0
+        while time.monotonic() < until:
+            conn = http.client.HTTPConnection("127.0.0.1", rig.hmi_port, timeout=2.0)
+            t0 = time.monotonic()
+            try:
+                conn.request("GET", "/api/state")
+                r = conn.getresponse()
+                r.read()
+                answered.append((r.status, time.monotonic() - t0))
+            except OSError as exc:  # a timeout of 2 s: the very failure this test is about
+                answered.append((0, time.monotonic() - t0))
+                print("no answer:", exc)
+            finally:
+                conn.close()
+            time.sleep(0.2)
+        assert all(t.is_alive() for t in slow)  # the slow ones were trickling throughout
+        print(f"{len(answered)} requests, slowest {max(d for _, d in answered):.3f} s")
+        assert len(answered) >= 10
+        assert [st for st, _ in answered] == [200] * len(answered)
+        assert max(d for _, d in answered) < 2.0
+    finally:
+        stop.set()
+        for t in slow:
+            t.join(5)
+        rig.stop()
 
 
 def test_a_page_that_cannot_be_served_leaves_the_controller_lubricating(tmp_path: Path):

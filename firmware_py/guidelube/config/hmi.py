@@ -10,6 +10,7 @@ the pages are read-only: nobody can log in, so nothing can be changed from the w
 from __future__ import annotations
 
 import ipaddress
+import re
 from pathlib import Path
 
 from pydantic import Field, SecretStr, model_validator
@@ -43,6 +44,11 @@ def split_listen(listen: str) -> tuple[str, int]:
     return host, port
 
 
+_SERVER_NAME = re.compile(r"(?i)[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?"
+                          r"(?:\.[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?)*\.?")
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+
+
 def is_loopback(host: str) -> bool:
     return host == "localhost" or ipaddress.ip_address(host).is_loopback
 
@@ -72,10 +78,23 @@ class HmiConfig(Section):
     LoadCredential=NAME:FILE puts it in $CREDENTIALS_DIRECTORY/NAME."""
     session_idle_s: float = Field(1800.0, ge=60, le=86_400)
     """A login ends after this long without a request, s."""
-    max_clients: int = Field(8, ge=1, le=64)
-    """Connections served at once; more are answered 503 and closed at once."""
+    server_names: list[str] = Field(default_factory=list, max_length=16)
+    """DNS names the page may be asked for (the Host header), beside the listen address
+    (and localhost when listening on loopback); any other Host is answered 421."""
+    max_clients: int = Field(64, ge=1, le=1024)
+    """Connections open at once (all clients). A new one beyond it closes the oldest that
+    has no request being worked on (an idle keep-alive or a request still arriving); 503
+    only when every one has."""
+    max_connections_per_client: int = Field(16, ge=1, le=1024)
+    """Connections open at once from one address; beyond it the same rule, among its own."""
+    worker_threads: int = Field(4, ge=1, le=32)
+    """Threads for the requests that read the database or wait for the controller (the
+    History page, logins, commands); the rest are answered by the connection thread."""
     request_timeout_s: float = Field(10.0, gt=0, le=120)
-    """A request (headers and body) must arrive within this long, s, or it is dropped."""
+    """A request (headers and body) must arrive within this long from its first byte, s,
+    or the connection is closed; the same time to take the response."""
+    keep_alive_s: float = Field(15.0, gt=0, le=600)
+    """An idle keep-alive connection is closed after this long without a request, s."""
     login_attempts_per_minute: int = Field(5, ge=1, le=100)
     """Failed logins allowed per client address per minute; then 429 until it passes."""
 
@@ -85,6 +104,10 @@ class HmiConfig(Section):
             split_listen(self.listen)
         except ValueError as exc:
             raise _bad(str(exc)) from None
+        for name in self.server_names:
+            if not _SERVER_NAME.fullmatch(name):
+                raise _bad(f"server_names: {name!r} is not a DNS name (letters, digits, "
+                           "'-' and '.')")
         sources = [name for name in ("password", "password_file", "password_credential")
                    if getattr(self, name) is not None]
         if len(sources) > 1:
@@ -98,6 +121,20 @@ class HmiConfig(Section):
     @property
     def port(self) -> int:
         return split_listen(self.listen)[1]
+
+    def allowed_hosts(self) -> tuple[frozenset[str], bool]:
+        """The host names a request's Host may carry (lower case, IPv6 without brackets),
+        and whether any IP address is allowed too (a wildcard listen: the box's own
+        addresses are not known here, and an address, unlike a name, cannot be rebound
+        to another server by DNS)."""
+        host = self.host.lower()
+        names = {n.lower().rstrip(".") for n in self.server_names}
+        wildcard = host in ("0.0.0.0", "::")
+        if wildcard or is_loopback(host):
+            names.update(LOOPBACK_NAMES)
+        if not wildcard:
+            names.add(host)
+        return frozenset(names), wildcard
 
     def resolve_password(self, base: Path | None = None) -> str | None:
         """The operator password (None: no login possible); ConfigError when unreadable."""

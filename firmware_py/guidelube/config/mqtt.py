@@ -21,6 +21,24 @@ def _bad(message: str) -> PydanticCustomError:
     return PydanticCustomError("mqtt_config", message)
 
 
+def masked_url(url: str) -> str:
+    """`url` with everything that could be a secret replaced: the userinfo before the
+    last "@" of the authority, and any query or fragment."""
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        scheme, rest = "", url
+    end = min((i for i in (rest.find("/"), rest.find("?"), rest.find("#")) if i >= 0),
+              default=len(rest))
+    authority, tail = rest[:end], rest[end:]
+    if "@" in authority:
+        authority = "***@" + authority.rpartition("@")[2]
+    for mark in ("?", "#"):
+        if mark in tail:
+            tail = tail.split(mark, 1)[0] + mark + "***"
+            break
+    return f"{scheme}{sep}{authority}{tail}"
+
+
 class MqttTlsConfig(Section):
     """TLS to the broker: the CA that signed the broker's certificate, and optionally the
     box's own client certificate and key (brokers that authenticate devices by certificate).
@@ -108,12 +126,21 @@ class MqttConfig(Section):
             if {"host", "port"} & self.model_fields_set:
                 raise _bad("give url or host/port, not both")
             parts = urlsplit(self.url)
+            shown = masked_url(self.url)
+            if "@" in parts.netloc:
+                # refused, not used: a secret in a URL ends up in every place a URL is
+                # shown (config check --json, logs, status); the message never repeats it
+                raise _bad(f'url "{shown}": no username or password in the url: give them'
+                           " as [mqtt] username and password_file (or password_credential)")
+            if parts.path not in ("", "/") or parts.query or parts.fragment:
+                raise _bad(f'url "{shown}": nothing after host:port (no path, query or'
+                           " fragment)")
             if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname:
-                raise _bad(f'url "{self.url}" must look like mqtt://host:port or mqtts://host:port')
+                raise _bad(f'url "{shown}" must look like mqtt://host:port or mqtts://host:port')
             try:
                 parts.port  # noqa: B018 - raises ValueError on a bad port
             except ValueError:
-                raise _bad(f'url "{self.url}" has a bad port') from None
+                raise _bad(f'url "{shown}" has a bad port') from None
             if parts.scheme == "mqtts" and self.tls is None:
                 raise _bad("an mqtts:// url needs a [mqtt.tls] section with ca_file")
         sources = [name for name in ("password", "password_file", "password_credential")

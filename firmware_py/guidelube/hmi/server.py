@@ -4,38 +4,39 @@ Why it cannot delay a poll or a relay write:
 - The control loop only publishes a snapshot (one reference swap, guidelube.hmi.snapshot)
   and drains the command queue it already drains for MQTT; it never waits for this server
   and takes no lock that a request holds.
-- One accept thread, and at most `max_clients` connection threads (a semaphore, never
-  waited on: a connection beyond it is answered 503 and closed at once: it costs one
-  accept and one close.
-- Every connection has a deadline for the whole request (`request_timeout_s`, headers and
-  body), enforced on every read, so a client that sends one byte a second is dropped when
-  it runs out, and a bounded time to take the response. A TLS handshake runs in the
-  connection's thread with a deadline of its own (the same length), never in the accept
-  thread.
-- One request per connection (HTTP/1.0 style): nothing is held between requests.
-- Its failures are its own: a request that raises is logged and closed; a server that
-  cannot bind or load its certificate logs, raises the `hmi_unavailable` alarm and leaves
-  the controller running without a page.
+- Connections live on one thread (_Reactor, a selectors loop) as buffers, not threads:
+  slow and idle clients hold no thread, every request has a deadline from its first byte,
+  and the caps (all clients, one address) close the oldest connection with no request
+  being worked on rather than refuse a new one. /api/state (encoded once per snapshot)
+  and the static files are answered there; what reads the database or waits for the loop
+  goes to a few worker threads. HTTP/1.1 keep-alive, TCP_NODELAY.
+- Before anything is served, the Host must be one the page is served under (421
+  otherwise: DNS rebinding), and a POST's Origin this server (403).
+- Its failures are its own: a request that raises is logged and answered 500; a server
+  that cannot bind or load its certificate logs, raises the `hmi_unavailable` alarm and
+  leaves the controller running without a page.
 
 Commands are checked by the MQTT part's parser (guidelube.mqtt.commands.parse_command: the
 same models, the same limits) and go through the controller's one command path
 (CommandQueue.call, drained by the loop like the MQTT link's commands); the request waits
-for the loop's reply, bounded.
+for the loop's reply, bounded, on a worker thread.
 """
 
 from __future__ import annotations
 
-import io
+import ipaddress
 import json
 import logging
+import queue
+import selectors
 import socket
-import socketserver
 import ssl
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from http.server import BaseHTTPRequestHandler
+from dataclasses import dataclass, field
+from http import HTTPStatus
 from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -100,6 +101,42 @@ class CommandGateway:
 
 
 # -- the application -----------------------------------------------------------------
+class AlarmCache:
+    """The active alarms as the page shows them, read from the database at most once per
+    `ttl_s` (and at once when the snapshot's alarm codes change or a command ran), so that
+    /api/state can be answered without a query."""
+
+    def __init__(self, history: HistoryReader, ttl_s: float,
+                 monotonic: Callable[[], float] = time.monotonic) -> None:
+        self.history = history
+        self.ttl_s = ttl_s
+        self._now = monotonic
+        self._cached: tuple[float, Any, list[dict[str, Any]]] | None = None
+
+    def _codes(self, snap: Any) -> Any:
+        return snap.get("alarm_codes") if snap is not None else None
+
+    def fresh(self, snap: Any) -> bool:
+        c = self._cached
+        return (c is not None and self._now() - c[0] < self.ttl_s
+                and c[1] == self._codes(snap))
+
+    def read(self, snap: Any) -> list[dict[str, Any]]:
+        c = self._cached
+        if c is not None and self.fresh(snap):
+            return c[2]
+        try:
+            alarms = self.history.active_alarms()
+        except Exception as exc:  # a database not yet created, locked for long...
+            log.debug("alarms not read: %s", exc)
+            alarms = []
+        self._cached = (self._now(), self._codes(snap), alarms)  # one reference swap
+        return alarms
+
+    def invalidate(self) -> None:
+        self._cached = None
+
+
 @dataclass
 class HmiContext:
     box: SnapshotBox
@@ -112,82 +149,92 @@ class HmiContext:
     lube_max_s: float
     tls: bool
     request_timeout_s: float
+    hosts: frozenset[str] = frozenset({"127.0.0.1", "localhost", "::1"})
+    any_ip_host: bool = False
+    alarms: AlarmCache = field(init=False)
+    _state: tuple[Any, Any, bytes] | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self.alarms = AlarmCache(self.history, min(1.0, self.poll_period_s))
 
     @property
     def every_ms(self) -> int:
         # live views refresh at most at the poll rate (and not faster than once a second)
         return int(max(1.0, self.poll_period_s) * 1000)
 
-
-class _DeadlineReader(io.RawIOBase):
-    """Socket reads that all end by one deadline: a slow sender cannot hold a thread."""
-
-    def __init__(self, sock: socket.socket, deadline: float) -> None:
-        self._sock = sock
-        self._deadline = deadline
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer: Any) -> int:
-        left = self._deadline - time.monotonic()
-        if left <= 0:
-            raise TimeoutError("request not complete within its deadline")
-        self._sock.settimeout(left)
-        return self._sock.recv_into(buffer)
-
-
-class _Writer(io.RawIOBase):
-    def __init__(self, sock: socket.socket) -> None:
-        self._sock = sock
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, data: Any) -> int:
-        self._sock.sendall(data)
-        return len(memoryview(data))
-
-
-class _Handler(BaseHTTPRequestHandler):
-    server: _Server
-    server_version = "guidelube"
-    sys_version = ""
-    protocol_version = "HTTP/1.0"
-
-    def setup(self) -> None:
-        ctx = self.server.ctx
-        self.connection = self.request
-        self.rfile = io.BufferedReader(
-            _DeadlineReader(self.connection, time.monotonic() + ctx.request_timeout_s))
-        self.wfile = _Writer(self.connection)  # type: ignore[assignment]
-
-    def finish(self) -> None:
+    def host_allowed(self, name: str) -> bool:
+        name = name.rstrip(".")
+        if name in self.hosts:
+            return True
+        if not self.any_ip_host:
+            return False
         try:
-            self.rfile.close()
-        except OSError:
-            pass
+            ipaddress.ip_address(name)
+        except ValueError:
+            return False
+        return True
 
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - stdlib name
-        log.debug("%s %s", self.client_address[0], format % args)
+    def state_body(self, snap: Any, alarms: list[dict[str, Any]]) -> bytes:
+        """/api/state's JSON, encoded once per snapshot and alarm list (the loop publishes
+        a new snapshot each poll; between two, every client gets the same bytes)."""
+        c = self._state
+        if c is not None and c[0] is snap and c[1] is alarms:
+            return c[2]
+        doc = thaw(snap)
+        doc["alarms"] = alarms
+        body = json.dumps(doc, allow_nan=False, default=str).encode("utf-8")
+        self._state = (snap, alarms, body)
+        return body
+
+
+class _Headers(dict[str, str]):
+    """A request's headers by lower-case name (the one value of each: a repeated Host,
+    Content-Length or Cookie is refused by the parser)."""
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return dict.get(self, key.lower(), default)
+
+
+@dataclass
+class Request:
+    method: str
+    target: str
+    version: str
+    headers: _Headers
+    body: bytes
+    client: tuple[str, int]
+    host: str  # the Host header as sent, lower case ("" when an HTTP/1.0 client sent none)
+
+
+@dataclass
+class Response:
+    status: int
+    headers: list[tuple[str, str]]
+    body: bytes
+    version: str = "HTTP/1.1"  # the request's (HTTP/1.0 keep-alive is said so)
+    head_only: bool = False  # a HEAD: the headers of the GET, no body
+
+
+class _Exchange:
+    """One request turned into one Response (the page's routes); built per request."""
+
+    def __init__(self, ctx: HmiContext, req: Request) -> None:
+        self._ctx = ctx
+        self.req = req
+        self.command = req.method
+        self.path = req.target
+        self.headers = req.headers
+        self.client_address = req.client
+        self.response: Response | None = None
 
     # -- helpers ----------------------------------------------------------------------
     @property
     def ctx(self) -> HmiContext:
-        return self.server.ctx
+        return self._ctx
 
     def _send(self, status: int, body: bytes, ctype: str,
               headers: tuple[tuple[str, str], ...] = ()) -> None:
-        self.connection.settimeout(self.ctx.request_timeout_s)  # time to take the response
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Connection", "close")
-        for k, v in SECURITY_HEADERS + headers:
-            self.send_header(k, v)
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
+        self.response = Response(status, [("Content-Type", ctype), *headers], body)
 
     def _html(self, status: int, text: str, headers: tuple[tuple[str, str], ...] = ()) -> None:
         self._send(status, text.encode("utf-8"), "text/html; charset=utf-8", headers)
@@ -207,7 +254,7 @@ class _Handler(BaseHTTPRequestHandler):
         return None
 
     def _session(self) -> Session | None:
-        return self.ctx.auth.session(self._cookie(COOKIE))
+        return self.ctx.auth.session(self._cookie(COOKIE), self.req.host)
 
     def _cookie_header(self, value: str, max_age: int | None = None) -> tuple[str, str]:
         parts = [f"{COOKIE}={value}", "Path=/", "HttpOnly", "SameSite=Strict"]
@@ -228,15 +275,12 @@ class _Handler(BaseHTTPRequestHandler):
         return bool(host) and origin == f"{scheme}://{host}"
 
     def _body(self, limit: int) -> bytes | None:
-        try:
-            n = int(self.headers.get("Content-Length", ""))
-        except ValueError:
-            self._json(411, {"ok": False, "error": "Content-Length needed"})
-            return None
-        if n < 0 or n > limit:
+        # the connection read exactly Content-Length bytes (and refused a missing, bad or
+        # too large one, chunked bodies too, before reading any)
+        if len(self.req.body) > limit:
             self._json(413, {"ok": False, "error": f"body larger than {limit} bytes"})
             return None
-        return self.rfile.read(n) if n else b""
+        return self.req.body
 
     def _page(self, title: str, path: str, body: str, session: Session | None,
               status: int = 200) -> None:
@@ -245,11 +289,7 @@ class _Handler(BaseHTTPRequestHandler):
                                         csrf=session.csrf if session else ""))
 
     def _alarms(self) -> list[dict[str, Any]]:
-        try:
-            return self.ctx.history.active_alarms()
-        except Exception as exc:  # a database not yet created, locked for long...
-            log.debug("alarms not read: %s", exc)
-            return []
+        return self.ctx.alarms.read(self.ctx.box.latest())
 
     # -- GET ----------------------------------------------------------------------------
     def do_HEAD(self) -> None:
@@ -274,9 +314,7 @@ class _Handler(BaseHTTPRequestHandler):
             if snap is None:
                 self._json(503, {"ok": False, "error": "the controller has not polled yet"})
                 return
-            doc = thaw(snap)
-            doc["alarms"] = self._alarms()
-            self._json(200, doc)
+            self._send(200, ctx.state_body(snap, self._alarms()), "application/json")
         elif path == "/history":
             self._history(snap)
         elif path in ("/actions", "/commissioning", "/commissioning/fragment"):
@@ -370,7 +408,8 @@ class _Handler(BaseHTTPRequestHandler):
                 ctx.auth.login_token(), nxt, "The login form expired: try again."), None,
                 status=403)
             return
-        session = ctx.auth.login(client, form.get("password", ""), self._cookie(COOKIE))
+        session = ctx.auth.login(client, form.get("password", ""), self._cookie(COOKIE),
+                                 host=self.req.host)
         if session is None:
             log.warning("web page: failed login from %s", client)
             self._page("Log in", "/login", pages.login_body(
@@ -407,6 +446,7 @@ class _Handler(BaseHTTPRequestHandler):
         if body is None:
             return
         status, doc = self.ctx.gateway.submit(name, body)
+        self.ctx.alarms.invalidate()  # an alarm-ack shows at the next read, not a second on
         log.info("web page: command %s from %s: %s", name, self.client_address[0],
                  "ok" if doc.get("ok") else doc.get("error"))
         self._json(status, doc)
@@ -418,58 +458,434 @@ def _local_path(p: str) -> str:
     return p if p in {href for href, _ in pages.PAGES} else "/"
 
 
-class _Server(socketserver.TCPServer):
-    allow_reuse_address = True
-    daemon_threads = True
-    request_queue_size = 64
+# -- the connections ------------------------------------------------------------------
+MAX_HEAD_BYTES = 16 * 1024
+_REASONS = {s.value: s.phrase for s in HTTPStatus}
+_SECURITY = "".join(f"{k}: {v}\r\n" for k, v in SECURITY_HEADERS).encode("latin-1")
+# served by the connection thread itself: no database, no waiting (see _Reactor)
+_INLINE_PATHS = frozenset({"/api/state", "/static/app.css", "/static/app.js"})
 
-    def __init__(self, address: tuple[str, int], ctx: HmiContext, max_clients: int,
-                 tls: ssl.SSLContext | None, family: int) -> None:
-        self.address_family = family
+
+def encode_response(resp: Response, *, version: str, keep: bool, head: bool) -> bytes:
+    lines = [f"HTTP/1.1 {resp.status} {_REASONS.get(resp.status, '')}\r\n"
+             f"Server: guidelube\r\nContent-Length: {len(resp.body)}\r\n"]
+    for k, v in resp.headers:
+        lines.append(f"{k}: {v}\r\n")
+    if not keep:
+        lines.append("Connection: close\r\n")
+    elif version == "HTTP/1.0":
+        lines.append("Connection: keep-alive\r\n")
+    head_bytes = "".join(lines).encode("latin-1") + _SECURITY + b"\r\n"
+    return head_bytes if head else head_bytes + resp.body
+
+
+class _BadRequest(Exception):
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def _host_name(host: str) -> str:
+    """The name or address of a Host header, without its port and brackets."""
+    if host.startswith("["):
+        return host[1:].partition("]")[0]
+    return host.rpartition(":")[0] if host.count(":") == 1 else host
+
+
+class _Conn:
+    """One client connection as the reactor keeps it: what has arrived, what is to go."""
+
+    __slots__ = ("sock", "addr", "inbuf", "out", "deadline", "opened", "busy", "keep",
+                 "handshaking", "events", "closed", "served")
+
+    def __init__(self, sock: socket.socket, addr: tuple[str, int], deadline: float,
+                 now: float) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.inbuf = bytearray()
+        self.out = memoryview(b"")
+        self.deadline = deadline
+        self.opened = now
+        self.busy = False  # a request of it is being worked on (or its answer sent)
+        self.keep = True
+        self.handshaking = False
+        self.events = 0
+        self.closed = False
+        self.served = 0  # requests answered on it
+
+
+class _Reactor:
+    """The web page's connections on one thread (selectors): accepting, reading requests,
+    sending answers, deadlines. A connection costs a buffer, not a thread, so slow and idle
+    clients cannot use up the page's threads:
+
+    - A request (headers and body) must arrive within `request_timeout_s` of its first byte
+      (a connection's first request: of the connection), its answer be taken within the
+      same time, and an idle keep-alive connection ends after `keep_alive_s`; the deadlines
+      are checked every 0.1 s, and a connection past its own is closed without an answer.
+    - At most `max_clients` connections, `max_connections_per_client` from one address. A
+      new connection beyond either closes the oldest of those that have no request being
+      worked on (idle, or a request still trickling in): a client holding connections
+      loses them to a client that comes to ask something. 503 only when every one of them
+      is being worked on.
+    - Requests for /api/state and the static files are answered on this thread (no
+      database, no waiting: the state's JSON is encoded once per snapshot); every other
+      one goes to `worker_threads` threads (the History page's queries, a login's hash, a
+      command's wait for the control loop) and its answer comes back here to be sent.
+    - HTTP/1.1 keep-alive (HTTP/1.0 with Connection: keep-alive), TCP_NODELAY, one request
+      at a time per connection (a pipelined one waits in the buffer).
+    """
+
+    def __init__(self, listener: socket.socket, ctx: HmiContext, app: Callable[[Request],
+                 Response], *, max_clients: int, per_client: int, workers: int,
+                 keep_alive_s: float, tls: ssl.SSLContext | None) -> None:
+        self.listener = listener
         self.ctx = ctx
-        self.tls_context = tls
-        self._slots = threading.BoundedSemaphore(max_clients)
+        self.app = app
+        self.max_clients = max_clients
+        self.per_client = per_client
+        self.keep_alive_s = keep_alive_s
+        self.tls = tls
+        self.sel = selectors.DefaultSelector()
+        self.conns: dict[int, _Conn] = {}
+        self.by_addr: dict[str, int] = {}
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._done: deque[tuple[_Conn, Response]] = deque()
+        self._jobs: queue.SimpleQueue[tuple[_Conn, Request] | None] = queue.SimpleQueue()
+        self._stop = threading.Event()
         self.refused = 0
-        super().__init__(address, _Handler)
+        self.evicted = 0
+        self._workers = [threading.Thread(target=self._work, name="hmi-worker", daemon=True)
+                         for _ in range(workers)]
+        listener.setblocking(False)
+        self.sel.register(listener, selectors.EVENT_READ, None)
+        self.sel.register(self._wake_r, selectors.EVENT_READ, None)
 
-    def process_request(self, request: Any, client_address: Any) -> None:
-        if not self._slots.acquire(blocking=False):
-            self.refused += 1
+    # -- the thread ---------------------------------------------------------------------
+    def run(self) -> None:
+        for t in self._workers:
+            t.start()
+        next_sweep = 0.0
+        while not self._stop.is_set():
+            events = self.sel.select(0.1)
+            for key, mask in events:
+                if key.fileobj is self.listener:
+                    self._accept()
+                elif key.fileobj is self._wake_r:
+                    self._drain_wake()
+                else:
+                    self._on_event(key.data, mask)
+            now = time.monotonic()
+            if now >= next_sweep:
+                next_sweep = now + 0.1
+                for conn in [c for c in self.conns.values()
+                             if (not c.busy or c.out) and c.deadline <= now]:
+                    self._close(conn)  # past its deadline: no answer to half a request
+        for conn in list(self.conns.values()):
+            self._close(conn)
+        for _ in self._workers:
+            self._jobs.put(None)
+
+    def _on_event(self, conn: _Conn, mask: int) -> None:
+        try:
+            if conn.handshaking:
+                self._handshake(conn)
+            else:
+                if mask & selectors.EVENT_WRITE:
+                    self._write(conn)
+                if mask & selectors.EVENT_READ and not conn.closed:
+                    self._read(conn)
+        except (OSError, ssl.SSLError) as exc:
+            log.debug("web page connection from %s: %s", conn.addr[0], exc)
+            self._close(conn)
+        except Exception:  # a bug: this connection only, never the page
+            log.warning("web page connection from %s failed", conn.addr[0], exc_info=True)
+            self._close(conn)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake()
+
+    def close(self) -> None:
+        self.sel.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"x")
+        except OSError:  # full (a wake-up is pending anyway) or closed
+            pass
+
+    def _drain_wake(self) -> None:
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except OSError:
+            pass
+        while self._done:
+            conn, resp = self._done.popleft()
+            if not conn.closed:
+                try:
+                    self._respond(conn, resp)
+                except (OSError, ssl.SSLError) as exc:
+                    log.debug("web page connection from %s: %s", conn.addr[0], exc)
+                    self._close(conn)
+
+    # -- admission ----------------------------------------------------------------------
+    def _accept(self) -> None:
+        for _ in range(64):
             try:
-                request.settimeout(0.05)
-                if self.tls_context is None:
-                    request.sendall(b"HTTP/1.0 503 Service Unavailable\r\nRetry-After: 1\r\n"
-                                    b"Content-Length: 0\r\nConnection: close\r\n\r\n")
+                sock, addr = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # EMFILE and the like: this one only
+                log.warning("web page: accept failed: %s", exc)
+                return
+            if not self._admit(addr[0]):
+                self.refused += 1
+                try:
+                    if self.tls is None:
+                        sock.send(b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 1\r\n"
+                                  b"Content-Length: 0\r\nConnection: close\r\n\r\n")
+                except OSError:
+                    pass
+                sock.close()
+                continue
+            sock.setblocking(False)
+            try:
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             except OSError:
                 pass
-            self.shutdown_request(request)
+            now = time.monotonic()
+            conn = _Conn(sock, (addr[0], addr[1]), now + self.ctx.request_timeout_s, now)
+            if self.tls is not None:
+                try:
+                    conn.sock = self.tls.wrap_socket(sock, server_side=True,
+                                                     do_handshake_on_connect=False)
+                except (OSError, ssl.SSLError):
+                    sock.close()
+                    continue
+                conn.handshaking = True
+            self.conns[conn.sock.fileno()] = conn
+            self.by_addr[conn.addr[0]] = self.by_addr.get(conn.addr[0], 0) + 1
+            self._watch(conn, selectors.EVENT_READ)
+
+    def _admit(self, address: str) -> bool:
+        """Room for one more connection from `address`, made by closing the oldest idle or
+        still-arriving one when a cap is reached; False when there is none to close."""
+        if self.by_addr.get(address, 0) >= self.per_client and not self._evict(address):
+            return False
+        return len(self.conns) < self.max_clients or self._evict(None)
+
+    def _evict(self, address: str | None) -> bool:
+        idle = [c for c in self.conns.values()
+                if not c.busy and (address is None or c.addr[0] == address)]
+        if not idle:
+            return False
+        self.evicted += 1
+        self._close(min(idle, key=lambda c: c.opened))
+        return True
+
+    # -- one connection -----------------------------------------------------------------
+    def _watch(self, conn: _Conn, events: int) -> None:
+        if events == conn.events:
             return
-        t = threading.Thread(target=self._work, args=(request, client_address),
-                             name="hmi-connection", daemon=True)
-        try:
-            t.start()
-        except RuntimeError:  # no thread to be had: drop this connection only
-            self._slots.release()
-            self.shutdown_request(request)
+        if conn.events == 0:
+            self.sel.register(conn.sock, events, conn)
+        elif events == 0:
+            self.sel.unregister(conn.sock)
+        else:
+            self.sel.modify(conn.sock, events, conn)
+        conn.events = events
 
-    def _work(self, request: Any, client_address: Any) -> None:
+    def _close(self, conn: _Conn) -> None:
+        if conn.closed:
+            return
+        conn.closed = True
+        if conn.events:
+            try:
+                self.sel.unregister(conn.sock)
+            except (KeyError, ValueError):
+                pass
+        self.conns.pop(conn.sock.fileno(), None)
+        left = self.by_addr.get(conn.addr[0], 1) - 1
+        if left > 0:
+            self.by_addr[conn.addr[0]] = left
+        else:
+            self.by_addr.pop(conn.addr[0], None)
         try:
-            if self.tls_context is not None:
-                # a blocking handshake with a timeout is bounded as a whole (CPython keeps
-                # one deadline across its reads), however slowly the client sends
-                request.settimeout(self.ctx.request_timeout_s)
-                request = self.tls_context.wrap_socket(request, server_side=True,
-                                                       do_handshake_on_connect=False)
-                request.do_handshake()
-            self.finish_request(request, client_address)
-        except Exception as exc:
-            log.debug("web page connection from %s: %s", client_address[0], exc)
-        finally:
-            self.shutdown_request(request)
-            self._slots.release()
+            conn.sock.close()
+        except OSError:
+            pass
 
-    def handle_error(self, request: Any, client_address: Any) -> None:
-        log.warning("web page request from %s failed", client_address[0], exc_info=True)
+    def _handshake(self, conn: _Conn) -> None:
+        assert isinstance(conn.sock, ssl.SSLSocket)
+        try:
+            conn.sock.do_handshake()
+        except ssl.SSLWantReadError:
+            self._watch(conn, selectors.EVENT_READ)
+            return
+        except ssl.SSLWantWriteError:
+            self._watch(conn, selectors.EVENT_READ | selectors.EVENT_WRITE)
+            return
+        conn.handshaking = False
+        self._watch(conn, selectors.EVENT_READ)
+        self._read(conn)  # the request may have come with the handshake's last flight
+
+    def _read(self, conn: _Conn) -> None:
+        while True:
+            try:
+                data = conn.sock.recv(65536)
+            except (BlockingIOError, ssl.SSLWantReadError, InterruptedError):
+                break
+            except ssl.SSLWantWriteError:
+                break
+            if not data:
+                self._close(conn)
+                return
+            if not conn.inbuf and not conn.busy and conn.served:
+                # the first byte of a keep-alive connection's next request: its deadline
+                # starts now (a connection's first request counts from the connection)
+                conn.deadline = time.monotonic() + self.ctx.request_timeout_s
+            conn.inbuf += data
+            if len(conn.inbuf) > MAX_HEAD_BYTES + self.ctx.gateway.max_bytes:
+                self._close(conn)
+                return
+            if not isinstance(conn.sock, ssl.SSLSocket) or not conn.sock.pending():
+                break
+        if not conn.busy:
+            self._next_request(conn)
+
+    def _next_request(self, conn: _Conn) -> None:
+        """Start the request complete in conn's buffer, if there is one."""
+        try:
+            req = self._parse(conn)
+        except _BadRequest as exc:
+            conn.inbuf.clear()
+            conn.keep = False
+            self._respond(conn, Response(exc.status, [("Content-Type", "application/json")],
+                                         json.dumps({"ok": False, "error": str(exc)}).encode()))
+            return
+        if req is None:
+            return
+        conn.busy = True
+        self._watch(conn, 0)  # nothing read while it is worked on
+        path = urlsplit(req.target).path
+        if req.method in ("GET", "HEAD") and path in _INLINE_PATHS and (
+                path != "/api/state" or self.ctx.alarms.fresh(self.ctx.box.latest())):
+            self._respond(conn, self._answer(req))
+        else:
+            self._jobs.put((conn, req))
+
+    def _parse(self, conn: _Conn) -> Request | None:
+        buf = conn.inbuf
+        end = buf.find(b"\r\n\r\n")
+        if end < 0:
+            if len(buf) > MAX_HEAD_BYTES:
+                raise _BadRequest(431, "request header larger than 16 KiB")
+            return None
+        if end > MAX_HEAD_BYTES:
+            raise _BadRequest(431, "request header larger than 16 KiB")
+        try:
+            text = bytes(buf[:end]).decode("latin-1")
+        except UnicodeDecodeError:  # pragma: no cover - latin-1 decodes every byte
+            raise _BadRequest(400, "bad request") from None
+        lines = text.split("\r\n")
+        parts = lines[0].split(" ")
+        if len(parts) != 3 or parts[2] not in ("HTTP/1.1", "HTTP/1.0") or not parts[1]:
+            raise _BadRequest(400, "bad request line")
+        method, target, version = parts
+        headers = _Headers()
+        for line in lines[1:]:
+            name, sep, value = line.partition(":")
+            name = name.strip().lower()
+            if not sep or not name or name != name.strip() or line[:1] in (" ", "\t"):
+                raise _BadRequest(400, "bad header line")
+            if name in headers and name in ("host", "content-length", "cookie",
+                                            "transfer-encoding"):
+                raise _BadRequest(400, f"{name} given twice")
+            headers[name] = value.strip()
+        if "transfer-encoding" in headers:
+            raise _BadRequest(411, "Content-Length needed (no chunked bodies)")
+        length_text = headers.get("content-length")
+        if length_text is None:
+            if method == "POST":
+                raise _BadRequest(411, "Content-Length needed")
+            length = 0
+        else:
+            if not length_text.isdigit():
+                raise _BadRequest(400, "bad Content-Length")
+            length = int(length_text)
+            limit = (self.ctx.gateway.max_bytes if target.startswith("/api/cmd/")
+                     else MAX_FORM_BYTES)
+            if length > limit:
+                raise _BadRequest(413, f"body larger than {limit} bytes")
+        start = end + 4
+        if len(buf) < start + length:
+            return None
+        body = bytes(buf[start:start + length])
+        del buf[:start + length]
+        host = headers.get("host")
+        if host is None and version == "HTTP/1.1":
+            raise _BadRequest(400, "Host header needed")
+        connection = headers.get("connection", "").lower()
+        conn.keep = ("close" not in connection if version == "HTTP/1.1"
+                     else "keep-alive" in connection)
+        return Request(method, target, version, headers, body, conn.addr,
+                       (host or "").lower())
+
+    def _answer(self, req: Request) -> Response:
+        try:
+            resp = self.app(req)
+            resp.head_only = req.method == "HEAD"
+            return resp
+        except Exception:
+            log.warning("web page request from %s failed", req.client[0], exc_info=True)
+            return Response(500, [("Content-Type", "application/json")],
+                            b'{"ok": false, "error": "internal error"}')
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            conn, req = job
+            resp = self._answer(req)
+            self._done.append((conn, resp))
+            self._wake()
+
+    def _respond(self, conn: _Conn, resp: Response) -> None:
+        conn.busy = True
+        conn.served += 1
+        data = encode_response(resp, version=resp.version, keep=conn.keep,
+                               head=resp.head_only)
+        conn.out = memoryview(data)
+        conn.deadline = time.monotonic() + self.ctx.request_timeout_s
+        self._write(conn)
+
+    def _write(self, conn: _Conn) -> None:
+        while conn.out:
+            try:
+                n = conn.sock.send(conn.out)
+            except (BlockingIOError, ssl.SSLWantWriteError, InterruptedError):
+                self._watch(conn, selectors.EVENT_WRITE)
+                return
+            except ssl.SSLWantReadError:
+                self._watch(conn, selectors.EVENT_READ)
+                return
+            conn.out = conn.out[n:]
+        if not conn.keep:
+            self._close(conn)
+            return
+        conn.busy = False
+        conn.deadline = time.monotonic() + self.keep_alive_s
+        self._watch(conn, selectors.EVENT_READ)
+        if conn.inbuf:  # a pipelined request is already here
+            conn.deadline = time.monotonic() + self.ctx.request_timeout_s
+            self._next_request(conn)
 
 
 class HmiServer:
@@ -479,14 +895,15 @@ class HmiServer:
         self.cfg = cfg
         self.ctx = ctx
         self.config_dir = config_dir
-        self._server: _Server | None = None
+        self._listener: socket.socket | None = None
+        self._reactor: _Reactor | None = None
         self._thread: threading.Thread | None = None
 
     @property
     def address(self) -> tuple[str, int] | None:
-        if self._server is None:
+        if self._listener is None:
             return None
-        host, port = self._server.server_address[:2]
+        host, port = self._listener.getsockname()[:2]
         return str(host), int(port)
 
     def _tls(self) -> ssl.SSLContext | None:
@@ -506,24 +923,55 @@ class HmiServer:
         """Raises OSError or ssl.SSLError when it cannot serve (the caller logs it)."""
         host, port = self.cfg.host, self.cfg.port
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self._server = _Server((host, port), self.ctx, self.cfg.max_clients, self._tls(),
-                               family)
-        self._thread = threading.Thread(target=self._serve, name="hmi-accept", daemon=True)
+        tls = self._tls()
+        listener = socket.create_server((host, port), family=family, backlog=128,
+                                        reuse_port=False)
+        self._listener = listener
+        self._reactor = _Reactor(
+            listener, self.ctx, lambda req: handle(self.ctx, req),
+            max_clients=self.cfg.max_clients, per_client=self.cfg.max_connections_per_client,
+            workers=self.cfg.worker_threads, keep_alive_s=self.cfg.keep_alive_s, tls=tls)
+        self._thread = threading.Thread(target=self._serve, name="hmi-connections",
+                                        daemon=True)
         self._thread.start()
 
     def _serve(self) -> None:
-        assert self._server is not None
+        assert self._reactor is not None
         try:
-            self._server.serve_forever(poll_interval=0.5)
+            self._reactor.run()
         except Exception:
             log.exception("web page server stopped (control goes on)")
 
     def close(self) -> None:
-        server, self._server = self._server, None
-        if server is not None:
-            server.shutdown()
-            server.server_close()
+        reactor, self._reactor = self._reactor, None
+        if reactor is not None:
+            reactor.stop()
+            if self._thread is not None:
+                self._thread.join(5)
+            reactor.close()
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            listener.close()
         self.ctx.history.close()
+
+
+def handle(ctx: HmiContext, req: Request) -> Response:
+    """The page's answer to one request: a Host it is not served under is 421 before
+    anything else (DNS rebinding: a page elsewhere whose name now points at the box)."""
+    if req.host and not ctx.host_allowed(_host_name(req.host)):
+        return Response(421, [("Content-Type", "application/json")],
+                        b'{"ok": false, "error": "this page is not served under that Host"}')
+    ex = _Exchange(ctx, req)
+    if req.method in ("GET", "HEAD"):
+        ex.do_GET()
+    elif req.method == "POST":
+        ex.do_POST()
+    else:
+        return Response(405, [("Content-Type", "application/json"), ("Allow", "GET, HEAD, POST")],
+                        b'{"ok": false, "error": "method not allowed"}')
+    assert ex.response is not None
+    ex.response.version = req.version
+    return ex.response
 
 
 def make_hmi(cfg: Any, commands: Any, *, db_path: Path, config_dir: Path | None,
@@ -541,6 +989,7 @@ def make_hmi(cfg: Any, commands: Any, *, db_path: Path, config_dir: Path | None,
         password = None
     max_bytes = cfg.mqtt.max_command_bytes if cfg.mqtt is not None else 1024 * 1024
     poll = cfg.controller.poll_period_s
+    hosts, any_ip = hmi.allowed_hosts()
     ctx = HmiContext(
         box=SnapshotBox(),
         auth=Auth(password, idle_s=hmi.session_idle_s,
@@ -554,5 +1003,7 @@ def make_hmi(cfg: Any, commands: Any, *, db_path: Path, config_dir: Path | None,
         lube_max_s=cfg.pump.max_on_s,
         tls=hmi.tls is not None,
         request_timeout_s=hmi.request_timeout_s,
+        hosts=hosts,
+        any_ip_host=any_ip,
     )
     return HmiServer(hmi, ctx, config_dir=config_dir)
