@@ -73,16 +73,15 @@ def box_python(box: Path) -> str:
 
 def read_plan(cfg_path: Path) -> list[dict[str, object]]:
     """The requests one controller poll sends (the adapter's own grouping)."""
-    from guidelube.clock import RealClock
     from guidelube.config import load_config
-    from guidelube.io.adapter import ModbusIO, _group
+    from guidelube.io.signals import group_blocks, resolve_signals
 
     cfg = load_config(cfg_path)
-    io = ModbusIO(cfg.io, RealClock())
+    specs = resolve_signals(cfg.io)
     plan = []
     for dev_name, dev in cfg.io.devices.items():
-        sigs = [s for s in io._signals.values() if s.device == dev_name]
-        for block in _group(sigs, dev, True):
+        sigs = [s for s in specs.values() if s.device == dev_name]
+        for block in group_blocks(sigs, dev, True):
             plan.append({"function": block.function, "start": block.start,
                          "count": block.count, "device_id": dev.device_id})
     return plan

@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from guidelube.clock import RealClock  # noqa: E402
 from guidelube.config import parse_config  # noqa: E402
-from guidelube.io.adapter import ModbusIO, quiet_pymodbus  # noqa: E402
+from guidelube.io.adapter import ModbusIO  # noqa: E402
+from guidelube.io.bus import quiet_pymodbus  # noqa: E402
 from guidelube.io.codec import decode, encode  # noqa: E402
 from io_support import ModbusTestServer, ServedDevice  # noqa: E402
 from pymodbus.client import ModbusTcpClient  # noqa: E402

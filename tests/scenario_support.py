@@ -177,12 +177,12 @@ def run_scenario(sc: Scenario, tmp: Path) -> Result:
     sim = SimServer(cfg.io, clock=clock, schedule=sc.schedule, initial_film=sc.initial_film)
     io: Any
     if sc.modbus:
-        from guidelube.io.adapter import ModbusIO
+        from guidelube.inputs import open_inputs
 
         sim.start()
         data["io"]["buses"]["sim"]["port"] = sim.port
         cfg = parse_config(data)
-        io = ModbusIO(cfg.io, clock, wire_clock=clock)
+        io = open_inputs(cfg.io, clock, wire_clock=clock)
         io.open()
         io.arm_watchdog()
     else:

@@ -15,7 +15,7 @@ from guidelube.clock import SimulatedClock
 from guidelube.config import parse_config
 from guidelube.controller.loop import Controller
 from guidelube.controller.models import ModelSet
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import open_inputs
 from guidelube.state import StateStore
 
 pytest.importorskip("guidelube_tools.sim.server")
@@ -43,7 +43,7 @@ def rig(tmp_path: Path) -> Iterator[dict[str, Any]]:
                     clock=clock, schedule=default_schedule(job_s=3600.0), initial_film=0.7)
     sim.start()
     cfg = parse_config(sim_controller_data(tmp_path, sim.port, **Z_ON_4_20))
-    io = ModbusIO(cfg.io, clock)
+    io = open_inputs(cfg.io, clock)
     io.open()
     store = StateStore(cfg.state.db_path, machine="lathe-1")
     ctl = Controller(cfg, io, clock, store, ModelSet.load(cfg.models), mode="smart")

@@ -17,7 +17,7 @@ from guidelube.config import parse_config
 from guidelube.controller.api import CommandQueue
 from guidelube.controller.loop import Controller
 from guidelube.controller.models import ModelSet
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import open_inputs
 from guidelube.state import StateStore
 
 pytest.importorskip("guidelube_tools.sim.server")
@@ -47,7 +47,7 @@ def rig(tmp_path):
         sim.start()
         cfg = parse_config(sim_controller_data(
             tmp_path, sim.port, mqtt={"host": "127.0.0.1", "port": broker.port}))
-        io = ModbusIO(cfg.io, clock)
+        io = open_inputs(cfg.io, clock)
         stack.callback(io.close)
         io.open()
         store = StateStore(cfg.state.db_path, machine="lathe-1")

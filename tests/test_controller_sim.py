@@ -11,7 +11,7 @@ from guidelube.config import parse_config
 from guidelube.controller.loop import Controller
 from guidelube.controller.models import ModelSet
 from guidelube.core.control_law import decide
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import open_inputs
 from guidelube.state import StateStore
 
 pytest.importorskip("guidelube_tools.sim.server")
@@ -29,7 +29,7 @@ class SimRig:
                              initial_film=0.7)
         self.sim.start()
         self.cfg = parse_config(sim_controller_data(tmp_path, self.sim.port, **sections))
-        self.io = ModbusIO(self.cfg.io, self.clock)
+        self.io = open_inputs(self.cfg.io, self.clock)
         self.io.open()
         self.io.arm_watchdog()
         self.store = StateStore(self.cfg.state.db_path, machine="lathe-1")

@@ -12,7 +12,7 @@ import pytest
 from controller_support import sim_controller_data
 from guidelube.clock import SimulatedClock
 from guidelube.config import parse_config
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import open_inputs
 from guidelube.state import StateStore
 
 pytest.importorskip("guidelube_tools.sim.server")
@@ -33,7 +33,7 @@ def test_a_failed_arming_of_the_module_watchdog_is_an_alarm_not_an_info_line(tmp
     try:
         cfg = parse_config(sim_controller_data(tmp_path, sim.port, io={"devices": {
             "pump": {"timeout_s": 0.1, "retries": 0}}}))
-        io = ModbusIO(cfg.io, clock)
+        io = open_inputs(cfg.io, clock)
         io.open()
         store = StateStore(cfg.state.db_path)
         sim.inject("device-offline:pump")  # the WAGO node does not answer the arming
@@ -325,7 +325,7 @@ def modbus_controller(tmp_path, **sections):
     ctl = None
     try:
         cfg = parse_config(sim_controller_data(tmp_path, sim.port, **sections))
-        io = ModbusIO(cfg.io, clock)
+        io = open_inputs(cfg.io, clock)
         io.open()
         ctl = Controller(cfg, io, clock, StateStore(cfg.state.db_path), ModelSet.load(
             cfg.models))
@@ -398,7 +398,7 @@ def test_slow_relay_replies_read_back_fails_yet_the_pump_is_cut_and_alarmed(tmp_
             tmp_path, sim.port, controller={"poll_period_s": 5.0, "mode": "ordinary"},
             pump={"max_on_s": 30.0, "min_off_s": 0.0},
             io={"devices": {"pump": {"timeout_s": 0.1, "retries": 0}}}))
-        io = ModbusIO(cfg.io, clock)
+        io = open_inputs(cfg.io, clock)
         io.open()
         ctl = Controller(cfg, io, clock, StateStore(cfg.state.db_path), ModelSet.load(
             cfg.models), mode="ordinary")

@@ -443,7 +443,7 @@ def test_arm_watchdog_refuses_a_timeout_shorter_than_three_polls(served):
     assert report.status == "failed" and "shorter than 3 poll periods" in report.detail
 
 
-def test_waveform_block_is_read_in_one_request_and_gives_its_filtered_p2p(served):
+def test_waveform_block_is_read_in_one_request_as_samples_and_conditioned_above_io_to_p2p(served):
     import math
 
     # 100 samples of a 50 Hz phase current, 2.45 A peak-to-peak, in mA counts, with 400 Hz noise
@@ -470,8 +470,13 @@ def test_waveform_block_is_read_in_one_request_and_gives_its_filtered_p2p(served
     )
     served.ios.append(io)
     r = io.read_all()["z_current"]
-    assert r.ok and r.value == pytest.approx(2.45, rel=0.03)
+    # io decodes and scales the block; it does not condition it
+    assert r.ok and r.value is None and r.samples is not None and len(r.samples) == 100
     assert dev.requests == 1  # the whole buffer in one request
+    from guidelube.inputs import ConditionedIO
+
+    p2p = ConditionedIO(io).last()["z_current"]
+    assert p2p.ok and p2p.samples is None and p2p.value == pytest.approx(2.45, rel=0.03)
 
 
 def test_waveform_that_does_not_fit_one_request_is_refused():

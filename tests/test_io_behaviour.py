@@ -9,7 +9,8 @@ import random
 import pytest
 from guidelube.clock import RealClock, SimulatedClock
 from guidelube.config import parse_config
-from guidelube.io.adapter import ModbusIO, _Backoff
+from guidelube.io.adapter import ModbusIO
+from guidelube.io.bus import Backoff as _Backoff
 from guidelube.io.quality import Quality
 from io_support import ModbusTestServer, PtyBridge, ServedDevice
 

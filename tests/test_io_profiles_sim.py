@@ -28,7 +28,7 @@ from guidelube.clock import SimulatedClock
 from guidelube.config import load_config
 from guidelube.config.io import IoConfig
 from guidelube.errors import ConfigError
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import ConditionedIO, open_inputs
 from guidelube.io.profiles import profile_dir
 from guidelube.io.quality import Quality
 from guidelube_tools.sim.server import SimServer
@@ -81,9 +81,9 @@ def sim(clock: SimulatedClock) -> Iterator[SimServer]:
 
 
 @pytest.fixture
-def adapter(sim: SimServer, clock: SimulatedClock) -> Iterator[ModbusIO]:
+def adapter(sim: SimServer, clock: SimulatedClock) -> Iterator[ConditionedIO]:
     assert sim.port is not None
-    io = ModbusIO(IoConfig.model_validate(io_dict(sim.port)), clock)
+    io = open_inputs(IoConfig.model_validate(io_dict(sim.port)), clock)
     io.open()
     yield io
     io.close()
@@ -91,7 +91,7 @@ def adapter(sim: SimServer, clock: SimulatedClock) -> Iterator[ModbusIO]:
 
 # ---- WAGO 750-352 watchdog ------------------------------------------------------------------
 def test_wago_watchdog_armed_time_then_mask_drops_the_relay_when_polling_stops(
-    sim: SimServer, adapter: ModbusIO, clock: SimulatedClock
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
 ) -> None:
     (report,) = [r for r in adapter.arm_watchdog() if r.device == "node"]
     assert report.status == "armed", report
@@ -110,7 +110,7 @@ def test_wago_watchdog_armed_time_then_mask_drops_the_relay_when_polling_stops(
 
 
 def test_arming_twice_keeps_the_running_watchdog_and_rearms_a_run_out_one(
-    sim: SimServer, adapter: ModbusIO, clock: SimulatedClock
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
 ) -> None:
     assert [r.status for r in adapter.arm_watchdog() if r.device == "node"] == ["armed"]
     (again,) = [r for r in adapter.arm_watchdog() if r.device == "node"]
@@ -123,7 +123,7 @@ def test_arming_twice_keeps_the_running_watchdog_and_rearms_a_run_out_one(
 
 
 def test_an_on_write_after_a_time_out_restarts_the_watchdog_and_switches_the_relay(
-    sim: SimServer, adapter: ModbusIO, clock: SimulatedClock, caplog: pytest.LogCaptureFixture
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock, caplog: pytest.LogCaptureFixture
 ) -> None:
     adapter.arm_watchdog()
     clock.advance(30.0)  # the controller stalled: the coupler holds its outputs at 0
@@ -156,7 +156,7 @@ def test_a_site_profile_with_the_old_sequence_fails_at_the_watchdog_and_never_ar
     site = wrong_wago_site_profile(tmp_path)
     cfg = io_dict(sim.port)
     cfg["profile_dir"] = str(site)
-    io = ModbusIO(IoConfig.model_validate(cfg), clock)
+    io = open_inputs(IoConfig.model_validate(cfg), clock)
     try:
         (report,) = [r for r in io.arm_watchdog() if r.device == "node"]
         assert report.status == "failed"
@@ -173,7 +173,7 @@ def test_a_site_profile_with_the_old_sequence_fails_at_the_watchdog_and_never_ar
 
 # ---- 4-20 mA loops, NE 43 ------------------------------------------------------------------
 def test_an_open_loop_on_the_750_455_is_a_loop_fault_not_4_ma(
-    sim: SimServer, adapter: ModbusIO
+    sim: SimServer, adapter: ConditionedIO
 ) -> None:
     good = adapter.read(["z_current"], force=True)["z_current"]
     assert good.ok and good.value == pytest.approx(sim.state()["served"]["z_current"], abs=1e-6)
@@ -190,7 +190,7 @@ def test_an_open_loop_on_the_750_455_is_a_loop_fault_not_4_ma(
 
 
 def test_the_750_455_status_bits_are_not_part_of_the_value(
-    sim: SimServer, adapter: ModbusIO
+    sim: SimServer, adapter: ConditionedIO
 ) -> None:
     sim.inject("loop-current:z_current:12")  # 12 mA: 0x3FF8 and B0..B2 clear
     r = adapter.read(["z_current"], force=True)["z_current"]
@@ -207,7 +207,7 @@ def test_the_750_455_status_bits_are_not_part_of_the_value(
     ],
 )
 def test_ne43_levels_on_a_4_20_transmitter_read_through_a_0_20_range(
-    sim: SimServer, adapter: ModbusIO, ma: float, quality: Quality, detail: str
+    sim: SimServer, adapter: ConditionedIO, ma: float, quality: Quality, detail: str
 ) -> None:
     sim.inject(f"loop-current:x_current:{ma}")
     r = adapter.read(["x_current"], force=True)["x_current"]
@@ -224,7 +224,7 @@ def test_ne43_levels_on_a_4_20_transmitter_read_through_a_0_20_range(
     ],
 )
 def test_ne43_high_level_on_a_module_that_shows_above_20_ma(
-    sim: SimServer, adapter: ModbusIO, ma: float, quality: Quality, detail: str
+    sim: SimServer, adapter: ConditionedIO, ma: float, quality: Quality, detail: str
 ) -> None:
     # the E1240's float goes above 20 mA (the ADAM-6017's 0-20 mA range ends at 20 mA)
     sim.inject(f"loop-current:moxa_loop:{ma}")
@@ -236,7 +236,7 @@ def test_ne43_thresholds_are_per_signal(sim: SimServer, clock: SimulatedClock) -
     assert sim.port is not None
     cfg = io_dict(sim.port)
     cfg["signals"]["x_current"]["ne43_low_ma"] = 3.0
-    io = ModbusIO(IoConfig.model_validate(cfg), clock)
+    io = open_inputs(IoConfig.model_validate(cfg), clock)
     try:
         sim.inject("loop-current:x_current:3.2")
         assert io.read(["x_current"], force=True)["x_current"].ok
@@ -250,7 +250,7 @@ def test_ne43_off_on_a_0_20_range_unless_asked(sim: SimServer, clock: SimulatedC
     assert sim.port is not None
     cfg = io_dict(sim.port)
     del cfg["signals"]["x_current"]["ne43"]
-    io = ModbusIO(IoConfig.model_validate(cfg), clock)
+    io = open_inputs(IoConfig.model_validate(cfg), clock)
     try:
         sim.inject("loop-current:x_current:2")
         r = io.read(["x_current"], force=True)["x_current"]
@@ -261,7 +261,7 @@ def test_ne43_off_on_a_0_20_range_unless_asked(sim: SimServer, clock: SimulatedC
 
 # ---- ioLogik E1240 --------------------------------------------------------------------------
 def test_e1240_reads_its_scaled_float_and_its_burn_out_status(
-    sim: SimServer, adapter: ModbusIO
+    sim: SimServer, adapter: ConditionedIO
 ) -> None:
     sim.inject("loop-current:spindle_current:12")
     r = adapter.read(["spindle_current"], force=True)["spindle_current"]
@@ -286,7 +286,7 @@ def test_e1240_full_scale_10_v_is_a_value_not_an_over_range_code() -> None:
     cfg = io_dict(srv.port)
     cfg["devices"] = {"moxa": cfg["devices"]["moxa"]}
     cfg["signals"] = {"feed_volts": cfg["signals"]["feed_volts"]}
-    io = ModbusIO(IoConfig.model_validate(cfg), SimulatedClock())
+    io = open_inputs(IoConfig.model_validate(cfg), SimulatedClock())
     try:
         r = io.read(["feed_volts"], force=True)["feed_volts"]
         assert r.ok and r.value == 10.0 and r.unit == "V", r
@@ -297,7 +297,7 @@ def test_e1240_full_scale_10_v_is_a_value_not_an_over_range_code() -> None:
 
 # ---- ADAM-6018 ------------------------------------------------------------------------------
 def test_adam_6018_burn_out_flag_makes_that_channel_open_circuit(
-    sim: SimServer, adapter: ModbusIO
+    sim: SimServer, adapter: ConditionedIO
 ) -> None:
     before = adapter.read(["temp_ta", "temp_tb"], force=True)
     assert before["temp_ta"].ok and before["temp_tb"].ok
@@ -343,8 +343,8 @@ def test_site_profiles_load_from_the_config_dir_and_shadow_packaged_ones_with_a_
     assert "site profile" in caplog.text and "shadows the packaged one" in caplog.text
     # the shadowing one is used, not the packaged one
     assert [w.address for w in cfg.io.profile("wago-750-352-lube").watchdog.before] == [4097]
-    io = ModbusIO(cfg.io, SimulatedClock())
-    assert io._signals["z_current"].address == 105  # resolved through the site profile
+    io = open_inputs(cfg.io, SimulatedClock())
+    assert io.signal_spec("z_current").address == 105  # resolved through the site profile
 
 
 def test_a_bad_site_profile_stops_the_config_with_its_file_and_key(tmp_path: Path) -> None:

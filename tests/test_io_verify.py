@@ -135,7 +135,7 @@ def test_the_old_wago_arming_sequence_fails_at_the_watchdog_block(
     assert re.search(
         r"failed block wago-750-352-lube watchdog \(pump\): arming failed: (watchdog status "
         r"register 4102 reads 0, expected 1 \(running\) after writing register 4097, then "
-        r"register 4096, then register 4103|watchdog time: exception 3 writing 10 to register "
+        r"register 4096, then register 4103|watchdog time: exception 3 \(illegal data value\) writing 10 to register "
         r"4096)", r.stdout), r.stdout
 
 

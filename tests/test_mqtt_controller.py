@@ -22,7 +22,7 @@ from guidelube.config import parse_config
 from guidelube.controller.api import CommandQueue
 from guidelube.controller.loop import Controller
 from guidelube.controller.models import ModelSet
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import open_inputs
 from guidelube.mqtt.link import MqttLink
 from guidelube.rollout import Rollout
 from guidelube.signing import TrustStore, sign_envelope
@@ -58,7 +58,7 @@ class Rig:
         }
         self.cfg = parse_config(sim_controller_data(tmp_path, self.sim.port, mqtt=mqtt))
         assert self.cfg.mqtt is not None
-        self.io = ModbusIO(self.cfg.io, self.clock)
+        self.io = open_inputs(self.cfg.io, self.clock)
         self.io.open()
         self.store = StateStore(self.cfg.state.db_path, machine="lathe-1")
         self.commands = CommandQueue()

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 from guidelube.clock import SimulatedClock
 from guidelube.config.io import IoConfig
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import ConditionedIO, open_inputs
 from guidelube_tools.sim.server import SimServer
 from pymodbus.client import ModbusTcpClient
 
@@ -42,16 +42,16 @@ def sim(clock: SimulatedClock) -> Iterator[SimServer]:
 
 
 @pytest.fixture
-def adapter(sim: SimServer, clock: SimulatedClock) -> Iterator[ModbusIO]:
+def adapter(sim: SimServer, clock: SimulatedClock) -> Iterator[ConditionedIO]:
     assert sim.port is not None
-    io = ModbusIO(at_port(wiring(), sim.port), clock)
+    io = open_inputs(at_port(wiring(), sim.port), clock)
     io.open()
     yield io
     io.close()
 
 
 def test_adapter_reads_every_signal_good_and_equal_to_what_the_sim_serves(
-    sim: SimServer, adapter: ModbusIO, clock: SimulatedClock
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
 ) -> None:
     for step in (2.0, 11.0, 47.0, 300.0):
         clock.advance(step)
@@ -66,7 +66,7 @@ def test_adapter_reads_every_signal_good_and_equal_to_what_the_sim_serves(
 
 
 def test_adapter_arms_the_wago_watchdog_and_the_relay_drops_when_the_master_is_silent(
-    sim: SimServer, adapter: ModbusIO, clock: SimulatedClock
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
 ) -> None:
     reports = {r.device: r for r in adapter.arm_watchdog()}
     assert reports["pump"].status == "armed", reports["pump"]
@@ -98,7 +98,7 @@ def test_a_waveform_block_gives_the_simulated_peak_to_peak(clock: SimulatedClock
     with SimServer(IoConfig.model_validate(io), clock=clock) as sim:
         assert sim.port is not None
         raw = ModbusTcpClient("127.0.0.1", port=sim.port, timeout=1.0, retries=0)
-        adapter = ModbusIO(at_port(io, sim.port), clock)
+        adapter = open_inputs(at_port(io, sim.port), clock)
         try:
             assert raw.connect()
             adapter.open()
@@ -126,7 +126,7 @@ def test_a_normally_closed_contact_is_served_inverted(clock: SimulatedClock) -> 
     with SimServer(IoConfig.model_validate(io), clock=clock) as sim:
         assert sim.port is not None
         raw = ModbusTcpClient("127.0.0.1", port=sim.port, timeout=1.0, retries=0)
-        adapter = ModbusIO(at_port(io, sim.port), clock)
+        adapter = open_inputs(at_port(io, sim.port), clock)
         try:
             assert raw.connect()
             assert raw.read_discrete_inputs(1, count=1, device_id=3).bits[0] is True  # closed: ok

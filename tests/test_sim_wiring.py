@@ -15,7 +15,7 @@ from guidelube.clock import SimulatedClock
 from guidelube.config import load_config
 from guidelube.config.io import IoConfig
 from guidelube.errors import ConfigError, GuidelubeError
-from guidelube.io.adapter import ModbusIO
+from guidelube.inputs import open_inputs
 from guidelube_tools.sim.register_map import build_register_map
 from guidelube_tools.sim.server import SimServer
 from guidelube_tools.sim.wiring import io_to_toml, wiring_for_profiles
@@ -64,7 +64,7 @@ def test_every_controller_signal_is_placed_and_reads_good_through_the_adapter(
     with SimServer(io, clock=clock) as sim:
         assert sim.port is not None
         io_dict["buses"]["sim"]["port"] = sim.port
-        adapter = ModbusIO(IoConfig.model_validate(io_dict), clock)
+        adapter = open_inputs(IoConfig.model_validate(io_dict), clock)
         try:
             adapter.open()
             for step in (3.0, 30.0, 400.0):

@@ -151,24 +151,27 @@ def modbus_signals() -> list[Any]:
     import tomllib
 
     from guidelube.config import load_config, parse_config
-    from guidelube.io.adapter import _resolve
+    from guidelube.io.signals import resolve_signal
 
     toml = REPO / "tools" / "guidelube_tools" / "sim" / "sim_io.toml"
     ios = [parse_config(tomllib.loads(toml.read_text())).io,
            load_config(REPO / "deploy" / "examples" / "lathe-lb15.toml").io]
-    return [_resolve(name, sig, io.devices[sig.device], io)
+    return [resolve_signal(name, sig, io.devices[sig.device], io)
             for io in ios for name, sig in io.signals.items()]
 
 
 def modbus_reply(sig: Any, words: list[int]) -> Any:
     """A device's reply through the adapter's decoding: a reading whose value, when its
-    quality is good, is a finite number or a bool."""
-    from guidelube.io.adapter import _convert
+    quality is good, is a finite number or a bool (a waveform's: finite samples)."""
+    from guidelube.io.decoding import decode_reading
 
-    reading = _convert(sig, words, 0.0)
+    reading = decode_reading(sig, words, 0.0)
     if getattr(reading.quality, "value", reading.quality) == "good":
         v = reading.value
-        assert isinstance(v, bool) or (isinstance(v, float) and math.isfinite(v)), reading
+        if reading.samples is not None:
+            assert v is None and all(math.isfinite(x) for x in reading.samples), reading
+        else:
+            assert isinstance(v, bool) or (isinstance(v, float) and math.isfinite(v)), reading
     return reading
 
 

@@ -86,12 +86,12 @@ def _open(path: Path) -> Any:
     from guidelube.clock import RealClock
     from guidelube.config import load_config
     from guidelube.errors import ConfigError
-    from guidelube.io.adapter import ModbusIO
+    from guidelube.inputs import open_inputs
 
     cfg = load_config(path)
     if not cfg.io.signals:
         raise ConfigError(f"{path.name} [io]: no signals configured")
-    return cfg, ModbusIO(cfg.io, RealClock())
+    return cfg, open_inputs(cfg.io, RealClock())
 
 
 def _table(readings: dict[str, Any]) -> str:

@@ -383,7 +383,7 @@ def run_verify(args: argparse.Namespace) -> int:
     from guidelube.clock import RealClock
     from guidelube.config import load_config
     from guidelube.errors import ConfigError, InputError
-    from guidelube.io.adapter import ModbusIO
+    from guidelube.inputs import open_inputs
 
     if not 0 < args.pulse <= MAX_PULSE_S:
         raise InputError(f"--pulse {args.pulse:g}: must be > 0 and <= {MAX_PULSE_S:g} s")
@@ -402,7 +402,7 @@ def run_verify(args: argparse.Namespace) -> int:
     ask = _Ask(args.yes, sys.stdin, out)
     started = datetime.now(UTC)
     guard = _Guard()
-    io = _GuardedIO(ModbusIO(cfg.io, RealClock()), guard)
+    io = _GuardedIO(open_inputs(cfg.io, RealClock()), guard)
     previous = signal.signal(signal.SIGTERM, guard.handler)
     previous_int = signal.signal(signal.SIGINT, guard.handler)
     steps: list[Step] = []

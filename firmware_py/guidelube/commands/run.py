@@ -100,7 +100,7 @@ def run_handler(args: argparse.Namespace) -> int:
     from guidelube.controller.loop import Controller
     from guidelube.controller.models import ModelSet
     from guidelube.controller.sdnotify import SdNotifier
-    from guidelube.io.adapter import ModbusIO
+    from guidelube.inputs import open_inputs
     from guidelube.state import StateStore, open_for_controller
 
     config_path = Path(args.config)
@@ -128,7 +128,7 @@ def run_handler(args: argparse.Namespace) -> int:
     # one controller per state directory, checked before any module is touched (the kernel
     # frees the lock when this process ends, however it ends)
     lock = instance.acquire(db)
-    io = ModbusIO(cfg.io, clock)
+    io = open_inputs(cfg.io, clock)
     io.open()
     # the relay goes OFF before anything that could fail (an unreadable state file, a bad
     # model): a controller that cannot start must not leave the pump running

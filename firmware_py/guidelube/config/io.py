@@ -52,7 +52,7 @@ from pydantic_core import PydanticCustomError
 from guidelube.config.base import Section
 
 if TYPE_CHECKING:
-    from guidelube.io.profiles import DeviceProfile
+    from guidelube.profiles import DeviceProfile
 
 # Signal names the controller looks for; other names may be configured (for commissioning).
 KNOWN_SIGNALS: tuple[str, ...] = (
@@ -337,7 +337,7 @@ class IoConfig(Section):
 
     def profile(self, profile_id: str) -> DeviceProfile:
         """The device profile of that id, site profiles first."""
-        from guidelube.io.profiles import load_profile
+        from guidelube.profiles import load_profile
 
         return load_profile(profile_id, self._site_dir)
 
@@ -357,7 +357,7 @@ class IoConfig(Section):
     @model_validator(mode="after")
     def _references(self, info: ValidationInfo) -> IoConfig:
         # Imported here: the profile loader reads package data, config/io.py stays light.
-        from guidelube.io.profiles import ProfileError, check_site_dir
+        from guidelube.profiles import ProfileError, check_site_dir
 
         if self.profile_dir is not None:
             base = (info.context or {}).get("config_dir") if info.context else None

@@ -20,8 +20,8 @@ import math
 import struct
 from typing import Final
 
-from guidelube.config.io import DataType, WordOrder
 from guidelube.errors import InputRefused
+from guidelube.profiles import DataType, WordOrder
 
 REGISTER_COUNT: Final[dict[str, int]] = {
     "bool": 1,

@@ -46,9 +46,15 @@ class Reading:
     # step of the wall clock neither makes an old value look fresh nor a fresh one stale;
     # None when not known (then the wall timestamp is all there is)
     mono: float | None = None
+    # the value in the module's own unit (the loop current in mA of a current input), before
+    # the signal's scale and offset: what NAMUR NE 43 is judged on, above io
+    module_value: float | None = None
+    # a waveform block's samples (scaled), whose peak-to-peak becomes the value above io
+    # (guidelube.inputs): io decodes, it does not condition
+    samples: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        if self.quality is Quality.good and self.value is None:
+        if self.quality is Quality.good and self.value is None and self.samples is None:
             raise ValueError(f"{self.name}: a good reading needs a value")
         if self.quality not in (Quality.good, Quality.stale, Quality.out_of_range):
             if self.value is not None:
