@@ -1,6 +1,8 @@
 """Shared fixtures: paths to the source's data, and a check that no test leaks threads
 (daemon or not), open files or sockets, or child processes (pymodbus system_health_check,
-zigpy verify_cleanup style)."""
+zigpy verify_cleanup style). The check costs a test little unless it left something: the
+garbage collector runs only when the first look finds a leak, and /proc is scanned for
+children only after a process was started (an audit hook counts the starts)."""
 
 from __future__ import annotations
 
@@ -34,6 +36,33 @@ def _fds() -> dict[str, str]:
         except OSError:  # closed while listing (the listing's own fd among them)
             continue
     return out
+
+
+# Process starts seen by this interpreter (PEP 578 audit events): subprocess, asyncio's
+# subprocesses, os.fork/forkpty/posix_spawn/spawn*/system/exec*. No start since the last
+# scan of /proc means no new child, so the scan (tens of ms on a busy machine) is skipped.
+SPAWN_EVENTS = frozenset({"subprocess.Popen", "os.fork", "os.forkpty", "os.posix_spawn",
+                          "os.spawn", "os.system", "os.exec"})
+_spawns = [0]
+
+
+def _count_spawns(event: str, args: tuple[object, ...]) -> None:
+    if event in SPAWN_EVENTS:
+        _spawns[0] += 1
+
+
+sys.addaudithook(_count_spawns)
+_children_seen: dict[str, object] = {"spawns": -1, "children": {}}
+
+
+def _children_now() -> dict[int, str]:
+    """_children(), from the last scan when no process was started since (a child that
+    exited meanwhile may still be listed: it is then only in a before-set, never reported)."""
+    if _children_seen["spawns"] != _spawns[0]:
+        spawns = _spawns[0]
+        _children_seen["children"] = _children()
+        _children_seen["spawns"] = spawns
+    return dict(_children_seen["children"])  # type: ignore[call-overload]
 
 
 def _children() -> dict[int, str]:
@@ -100,7 +129,7 @@ def no_leaks(request: pytest.FixtureRequest):
     killed so that it cannot disturb the next tests."""
     threads_before = set(threading.enumerate())
     fds_before = _fds()
-    children_before = set(_children())
+    children_before = set(_children_now())
     yield
     # brokers and subscribers (tests/mqtt_helpers.py) a test left running: stopped here, so
     # that a fixture whose set-up failed after starting one does not leave it to the next
@@ -112,15 +141,22 @@ def no_leaks(request: pytest.FixtureRequest):
         except Exception:  # already half gone: the leak is reported below anyway
             pass
     end = time.monotonic() + LEAK_GRACE_S
+    first = True
     while True:
-        gc.collect()  # a dropped but unclosed file object is still a leak: ResourceWarning
+        if not first:
+            # what only a cycle still holds (a dropped client with its socket) is closed by
+            # a collection; a full one costs 0.3 s in a grown test process, so it runs only
+            # when the first look found something
+            gc.collect()
         threads = [t for t in threading.enumerate()
                    if t not in threads_before and t.is_alive()]
         fds = _leaked_fds(fds_before)
-        children = {p: c for p, c in _children().items() if p not in children_before}
+        children = {p: c for p, c in _children_now().items() if p not in children_before}
         if not (threads or fds or children) or time.monotonic() > end:
             break
-        time.sleep(0.05)
+        if not first:
+            time.sleep(0.05)
+        first = False
     for pid in children:
         try:
             os.kill(pid, 9)
