@@ -168,6 +168,8 @@ def run_handler(args: argparse.Namespace) -> int:
             hmi = _start_hmi(cfg, ctl, commands, db, config_dir, clock)
         if cfg.scada is not None and cfg.scada.modbus_listen:
             _start_scada(cfg, ctl, db, clock, hmi)
+        if cfg.mqtt is not None and cfg.mqtt.sparkplug:
+            _start_sparkplug(cfg, ctl, commands, db, clock, hmi, config_dir)
         ctl.start()
         if link is not None:
             link.start()
@@ -312,13 +314,7 @@ def _start_scada(cfg: Any, ctl: Any, db: str | Path, clock: Any, hmi: Any | None
     from guidelube.scada.server import ScadaServer
 
     log = logging.getLogger("guidelube.scada")
-    if hmi is not None:
-        box = hmi.ctx.box
-    else:
-        from guidelube.hmi.snapshot import SnapshotBox
-
-        box = SnapshotBox()
-        ctl.tick_observers.append(box.publish)
+    box = _snapshots(ctl, hmi)
     server = ScadaServer(cfg.scada, box.latest, db, low_ml=cfg.pump.reservoir_low_ml,
                          wall=clock.time)
     now = clock.time()
@@ -333,6 +329,47 @@ def _start_scada(cfg: Any, ctl: Any, db: str | Path, clock: Any, hmi: Any | None
     ctl.store.clear_alarm("scada_unavailable", now)
     log.info("Modbus face (read-only) on %s:%s, unit %d", host, port, cfg.scada.unit_id)
     return server
+
+
+def _snapshots(ctl: Any, hmi: Any | None) -> Any:
+    """The web page's snapshot box, or one of the controller's own for the Modbus face and
+    the Sparkplug node when there is no web page (one per controller)."""
+    if hmi is not None:
+        return hmi.ctx.box
+    box = getattr(ctl, "_shared_snapshots", None)
+    if box is None:
+        from guidelube.hmi.snapshot import SnapshotBox
+
+        box = SnapshotBox()
+        ctl.tick_observers.append(box.publish)
+        ctl._shared_snapshots = box
+    return box
+
+
+def _start_sparkplug(cfg: Any, ctl: Any, commands: Any, db: str | Path, clock: Any,
+                     hmi: Any | None, config_dir: Path) -> Any | None:
+    """The Sparkplug B edge node on its own connection and thread. Without the
+    `sparkplug` extra (protobuf) it is an alarm, not a stop: the JSON topics go on."""
+    log = logging.getLogger("guidelube.sparkplug")
+    try:
+        from guidelube.sparkplug.node import SparkplugNode
+    except ImportError as exc:
+        log.error("Sparkplug B not started: %s (install the extra: pip install "
+                  "'guidelube[sparkplug]')", exc)
+        ctl.store.raise_alarm("sparkplug_unavailable",
+                              f"Sparkplug B needs protobuf: {exc}", clock.time())
+        return None
+    ctl.store.clear_alarm("sparkplug_unavailable", clock.time())
+    node = SparkplugNode(cfg.mqtt, site=cfg.machine.site, machine=cfg.machine.machine_id,
+                         signals=cfg.controller.signals, snapshot=_snapshots(ctl, hmi).latest,
+                         db=Path(db), commands=commands,
+                         period_s=cfg.controller.telemetry_period_s,
+                         low_ml=cfg.pump.reservoir_low_ml, config_dir=config_dir,
+                         wall=clock.time)
+    node.start()
+    ctl.shutdown.add("sparkplug", node.close)
+    log.info("Sparkplug B edge node %s/%s", node.group, node.node)
+    return node
 
 
 def _make_link(cfg: Any, db: str | Path, commands: Any, handler: Any, clock: Any,

@@ -115,6 +115,16 @@ class MqttConfig(Section):
         "homeassistant", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$"
     )
     """Home Assistant's discovery prefix (its MQTT integration's setting)."""
+    sparkplug: bool = False
+    """Also speak Sparkplug B (Eclipse Sparkplug 3.0) beside the JSON topics: NBIRTH/NDATA/
+    NDEATH of an edge node on its own connection (needs the `sparkplug` extra: protobuf)."""
+    group_id: str | None = Field(None, min_length=1, max_length=64, pattern=r"^[^/#+]+$")
+    """Sparkplug group id; absent: the site ([machine] site)."""
+    edge_node_id: str | None = Field(None, min_length=1, max_length=64, pattern=r"^[^/#+]+$")
+    """Sparkplug edge node id; absent: the machine id."""
+    primary_host_id: str | None = Field(None, min_length=1, max_length=64,
+                                        pattern=r"^[^/#+]+$")
+    """Sparkplug primary host application: births only while its STATE says online."""
     homeassistant_commands: bool = False
     """With discovery: also a mode select and alarm-acknowledge and lube-now buttons, which
     send the box's own commands (the broker's ACL must let Home Assistant's user write

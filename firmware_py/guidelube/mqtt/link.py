@@ -48,6 +48,21 @@ log = logging.getLogger("guidelube.mqtt")
 AlarmCallback = Callable[[str, bool, str], None]
 
 
+def secure(client: mqtt.Client, cfg: MqttConfig, password: Any) -> None:
+    """TLS and the login of [mqtt] on a new paho client (the link's, the Sparkplug node's)."""
+    if cfg.tls is not None:
+        client.tls_set(
+            ca_certs=cfg.tls.ca_file,
+            certfile=cfg.tls.cert_file,
+            keyfile=cfg.tls.key_file,
+            cert_reqs=ssl.CERT_REQUIRED,
+            tls_version=ssl.PROTOCOL_TLS_CLIENT,
+        )
+    if cfg.username:
+        client.username_pw_set(
+            cfg.username, password.get_secret_value() if password is not None else None)
+
+
 class Backoff:
     """Exponential backoff with jitter: attempt n waits in [cap/2, cap], cap = min*2**n <= max.
 
@@ -226,17 +241,7 @@ class MqttLink:
         # we resend from the outbox ourselves; paho's window only needs to fit ours
         client.max_inflight_messages_set(self.cfg.inflight_window)
         client.max_queued_messages_set(0)
-        if self.cfg.tls is not None:
-            client.tls_set(
-                ca_certs=self.cfg.tls.ca_file,
-                certfile=self.cfg.tls.cert_file,
-                keyfile=self.cfg.tls.key_file,
-                cert_reqs=ssl.CERT_REQUIRED,
-                tls_version=ssl.PROTOCOL_TLS_CLIENT,
-            )
-        if self.cfg.username:
-            password = self._password.get_secret_value() if self._password is not None else None
-            client.username_pw_set(self.cfg.username, password)
+        secure(client, self.cfg, self._password)
         client.will_set(
             topics.state(self.site, self.machine),
             json.dumps(self._offline_state("lost")),

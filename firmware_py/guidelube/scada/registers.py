@@ -30,7 +30,7 @@ ALARM_BITS: tuple[str, ...] = (
     "relay_stuck", "relay_unconfirmed", "pump_relay_dropped", "max_on_cut",
     "over_temperature", "model_invalid", "model_drift", "io_watchdog_not_armed",
     "storage_error", "state_reset", "cycle_record_repaired", "hmi_unavailable",
-    "rollout_unavailable", "scada_unavailable",
+    "rollout_unavailable", "scada_unavailable", "sparkplug_unavailable",
 )
 OTHER_ALARM_BIT = 31
 
