@@ -14,6 +14,12 @@ What the guard counts, whatever the bus does (docs/controller.md, "The pump rela
   retries it until it reads back, the status says so (`off_unconfirmed_s`), the controller
   raises `relay_unconfirmed` and drives the alarm output, and it is logged once when it
   starts and once when it ends, not at every retry.
+- Oil is what the relay did: `delivered_s()` is the relay's confirmed ON time, from the
+  ON's read-back to the OFF's read-back (or to the last poll that read it ON, when a poll
+  reads it OFF while the guard has it ON: the module dropped it), summed over every period.
+  A refused ON (min_off_s, an OFF not read back, a trip) adds nothing; a stall of the loop
+  with the relay ON adds all of it. The loop records a phase's ON time and oil from the
+  difference of two readings, never from the plan.
 """
 
 from __future__ import annotations
@@ -71,6 +77,12 @@ class RelayGuard:
         self.trips = 0
         self.off_retries = 0
         self.reasserts = 0
+        self.refusals = 0  # ON requests refused (min_off_s, OFF pending, tripped)
+        # the delivery ledger: confirmed ON seconds of closed periods, and the open one's
+        # start (the ON's read-back) and the last time a poll read it ON
+        self._delivered_s = 0.0
+        self._on_confirmed_at: float | None = None
+        self._seen_on_at: float | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> bool:
@@ -110,8 +122,10 @@ class RelayGuard:
                 return self._on
             if self._tripped:
                 # the loop asked for more than max_on_s: not again until OFF is read back
+                self.refusals += 1
                 return False
             if self._off_pending_since is not None:
+                self.refusals += 1
                 return False  # an OFF that has not read back: not ON again until it does
             now = self._clock.monotonic()
             if self._on and self._on_since is not None:
@@ -119,13 +133,51 @@ class RelayGuard:
                 # ON is written again so that it may be confirmed
                 if not self._confirmed:
                     self._confirmed = self._safe_write(True)
+                    self._note_on_confirmed(now)
                 return True
             if self._off_since is not None and now - self._off_since < self.min_off_s:
+                self.refusals += 1
                 return False
             self._on = True  # even if unconfirmed: may be ON, so the limits apply
             self._on_since = now
             self._confirmed = self._safe_write(True)
+            self._note_on_confirmed(now)
             return True
+
+    # -- the delivery ledger --------------------------------------------------------------
+    def _note_on_confirmed(self, now: float) -> None:
+        if self._confirmed and self._on_confirmed_at is None:
+            self._on_confirmed_at = self._seen_on_at = now
+
+    def _close_period(self, end: float) -> None:
+        start = self._on_confirmed_at
+        if start is not None:
+            self._delivered_s += max(0.0, end - start)
+        self._on_confirmed_at = self._seen_on_at = None
+
+    def delivered_s(self) -> float:
+        """Confirmed ON seconds of the relay since the guard was made (the open period up
+        to now). A phase's delivery is the difference of two readings."""
+        with self._lock:
+            open_s = 0.0
+            if self._on_confirmed_at is not None:
+                open_s = max(0.0, self._clock.monotonic() - self._on_confirmed_at)
+            return self._delivered_s + open_s
+
+    def observed(self, on: bool, at: float) -> None:
+        """A poll's read-back of the relay at monotonic `at` (a reading taken after the
+        current ON was written): ON keeps the period open; OFF while the guard has it ON
+        means the module dropped it (its watchdog, a restart): the period ends at the last
+        poll that read it ON (the oil after it is not counted: less oil recorded, the
+        schedule lubricates sooner, never the other way)."""
+        with self._lock:
+            if self._on_confirmed_at is None or at < self._on_confirmed_at:
+                return
+            if on:
+                self._seen_on_at = max(self._seen_on_at or at, at)
+            else:
+                end = self._seen_on_at if self._seen_on_at is not None else at
+                self._close_period(end)
 
     def reassert_on(self) -> bool:
         """Write ON again within the current ON period (its max_on_s count goes on): for a
@@ -137,6 +189,7 @@ class RelayGuard:
                 return False
             self.reasserts += 1
             self._confirmed = self._safe_write(True)
+            self._note_on_confirmed(self._clock.monotonic())
             return self._confirmed
 
     def force_off(self, why: str) -> bool:
@@ -144,6 +197,7 @@ class RelayGuard:
             ok = self._safe_write(False)
             now = self._clock.monotonic()
             if ok:
+                self._close_period(now)
                 if self._on or self._off_since is None:
                     self._off_since = now
                 if self._off_pending_since is not None:

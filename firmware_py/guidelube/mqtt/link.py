@@ -43,6 +43,9 @@ from guidelube.mqtt import topics
 from guidelube.mqtt.commands import CommandRefused, parse_command, run_command
 from guidelube.mqtt.outbox import FillAlarm, Outbox, OutboxRow
 
+# replies waiting for the link thread, at most (issue 21: bounded memory under floods)
+MAX_PENDING_REPLIES = 100
+
 log = logging.getLogger("guidelube.mqtt")
 
 AlarmCallback = Callable[[str, bool, str], None]
@@ -144,9 +147,16 @@ class MqttLink:
         self._lock = threading.Lock()
         self._state_doc: dict[str, Any] = {}
         self._state_dirty = False
+        # bounded: a flood of commands (1000/s, accepted or refused) costs at most this
+        # many waiting replies; past it a reply is dropped and counted (the command was
+        # refused as busy or already answered; the flood's sender learns nothing new)
         self._replies: queue.Queue[tuple[str, dict[str, Any], Properties | None, str | None]] = (
-            queue.Queue()
+            queue.Queue(maxsize=MAX_PENDING_REPLIES)
         )
+        self.replies_dropped = 0
+        # replies handed to paho and not yet acknowledged: at most the inflight window, so
+        # paho's own queue (unbounded: max_queued_messages 0, for the outbox) never grows
+        self._reply_inflight: set[int] = set()
         # in flight: paho mid -> outbox row id; `_sent_upto` is the highest row id handed to
         # paho on this connection, so a row is never published twice on one connection
         self._inflight: dict[int, int] = {}
@@ -331,6 +341,7 @@ class MqttLink:
         client, self._client = self._client, None
         self._connected = False
         self._inflight.clear()
+        self._reply_inflight.clear()
         self._sent_upto = 0
         if client is not None:
             try:
@@ -362,7 +373,8 @@ class MqttLink:
             return
         self._errors.clear("disconnect")
         self._errors.clear("loop")
-        if not (published or self._more_pending or self._inflight or self._wake.is_set()):
+        if not (published or self._more_pending or self._inflight or self._reply_inflight
+                or self._wake.is_set()):
             # nothing to send or wait for: sleep until woken, but keep the loop (pings,
             # commands) alive
             self._wake.wait(0.05)
@@ -482,6 +494,7 @@ class MqttLink:
     def _on_publish(
         self, client: mqtt.Client, userdata: Any, mid: int, reason_code: Any, properties: Any
     ) -> None:
+        self._reply_inflight.discard(mid)
         row_id = self._inflight.pop(mid, None)
         if row_id is None:
             return  # state or reply: nothing stored
@@ -574,14 +587,22 @@ class MqttLink:
         props = self._json_props()
         if props is not None and correlation is not None:
             props.CorrelationData = correlation
-        self._replies.put((name, doc, props, response_topic))
+        try:
+            self._replies.put_nowait((name, doc, props, response_topic))
+        except queue.Full:
+            self.replies_dropped += 1
+            self._errors.error("replies", "mqtt: commands arrive faster than replies can be "
+                               f"sent: replies dropped (more than {MAX_PENDING_REPLIES} "
+                               "waiting)")
         self._wake.set()
 
     def _publish_replies(self, client: mqtt.Client) -> None:
-        while True:
+        while len(self._reply_inflight) < self.cfg.inflight_window:
             try:
                 name, doc, props, response_topic = self._replies.get_nowait()
             except queue.Empty:
+                if not self._reply_inflight:
+                    self._errors.clear("replies")
                 return
             # always reply/{name}; also the MQTT 5 response topic when the request named
             # another one (the broker's ACL decides whether this box may publish there)
@@ -592,7 +613,9 @@ class MqttLink:
                 targets.append(response_topic)
             for topic in targets:
                 try:
-                    client.publish(topic, text, qos=1, properties=props)
+                    info = client.publish(topic, text, qos=1, properties=props)
+                    if info.rc == MQTTErrorCode.MQTT_ERR_SUCCESS:
+                        self._reply_inflight.add(info.mid)
                 except (ValueError, TypeError) as exc:
                     self._errors.error("reply", f"mqtt: cannot publish a reply on {topic!r}: {exc}")
 
