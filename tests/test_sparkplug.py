@@ -79,8 +79,10 @@ def test_an_edge_node_births_reports_rebirths_takes_commands_and_dies_with_its_b
         first = births[0]
         assert first.seq == 0 and first.bdseq is not None
         for name in ("Oil/Total", "Mode/Set", "Pump/On", "Model/F_dry", "Alarms/Active",
-                     "Commands/mode", "Node Control/Rebirth"):
+                     "Commands/mode", "Node Control/Rebirth", "Currents/Z",
+                     "Temperatures/temp_ta", "Reservoir/Remaining", "Models/Versions"):
             assert name in first.metrics, name
+        assert isinstance(first.metrics["Temperatures/temp_ta"], float)
         assert first.metrics["Mode/Set"] == "smart"
         # rebirth on request: seq 0 again, the same bdSeq
         n = len(births)

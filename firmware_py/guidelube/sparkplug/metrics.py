@@ -102,11 +102,33 @@ def _table() -> tuple[Metric, ...]:
 
 
 METRICS: tuple[Metric, ...] = _table()
+# the guideway and ambient temperatures of the config: aliases from 100, in the order of
+# [controller.signals] temperatures (ambient 99)
+TEMPERATURE_ALIAS = 100
+
+
+def _temperature(name: str) -> Callable[[Mapping[str, Any]], Any]:
+    return lambda d: (d.get("temperatures") or {}).get(name)
+
+
+def with_temperatures(temperatures: Any, ambient: str = "") -> tuple[Metric, ...]:
+    """The node's metrics: the fixed table and one per configured temperature signal."""
+    extra = [Metric(f"Temperatures/{name}", TEMPERATURE_ALIAS + i, DOUBLE, "°C", 0.2,
+                    _temperature(name)) for i, name in enumerate(temperatures or ())]
+    if ambient:
+        extra.append(Metric("Temperatures/Ambient", TEMPERATURE_ALIAS - 1, DOUBLE, "°C", 0.2,
+                            _temperature(ambient)))
+    return METRICS + tuple(extra)
+
+
 BY_NAME = {m.name: m for m in METRICS}
 BY_ALIAS = {m.alias: m for m in METRICS}
-# what a data message reports (never bdSeq, which only births and deaths carry, nor the
-# writable ones, whose value a host sets)
-REPORTED = tuple(m for m in METRICS if not m.writable and m.name != BDSEQ)
+
+
+def reported(table: tuple[Metric, ...]) -> tuple[Metric, ...]:
+    """What a data message reports: never bdSeq (births and deaths carry it), nor the
+    writable ones (a host sets them)."""
+    return tuple(m for m in table if not m.writable and m.name != BDSEQ)
 
 
 def _clean(m: Metric, value: Any) -> Any:
@@ -127,18 +149,19 @@ def _clean(m: Metric, value: Any) -> Any:
         return None
 
 
-def current_values(values: Mapping[str, Any]) -> dict[str, Any]:
+def current_values(values: Mapping[str, Any],
+                   table: tuple[Metric, ...] = METRICS) -> dict[str, Any]:
     """metric name -> cleaned value, for every metric a birth or a data message reports."""
-    return {m.name: _clean(m, m.value(values)) for m in METRICS}
+    return {m.name: _clean(m, m.value(values)) for m in table}
 
 
 def changed(old: Mapping[str, Any], new: Mapping[str, Any],
-            *, period_due: bool) -> list[str]:
+            *, period_due: bool, table: tuple[Metric, ...] = METRICS) -> list[str]:
     """Report-by-exception: the metrics to send now. A number moved by no more than its
     deadband waits for the telemetry period (`period_due`); a change of null, a flag, a
     string or an integer is sent at once."""
     out = []
-    for m in REPORTED:
+    for m in reported(table):
         a, b = old.get(m.name), new.get(m.name)
         if a == b:
             continue
@@ -164,12 +187,13 @@ def _set(target: Any, m: Metric, value: Any) -> None:
         target.double_value = float(value)
 
 
-def birth(values: Mapping[str, Any], *, seq: int, bdseq: int, timestamp_ms: int) -> bytes:
+def birth(values: Mapping[str, Any], *, seq: int, bdseq: int, timestamp_ms: int,
+          table: tuple[Metric, ...] = METRICS) -> bytes:
     """NBIRTH: every metric with name, alias, datatype, unit property and value."""
     p = pb.Payload(timestamp=timestamp_ms, seq=seq)
-    cur = current_values(values)
+    cur = current_values(values, table)
     cur[BDSEQ] = bdseq
-    for m in METRICS:
+    for m in table:
         metric = p.metrics.add(name=m.name, alias=m.alias, datatype=m.datatype,
                                timestamp=timestamp_ms)
         if m.unit:
@@ -183,12 +207,13 @@ def birth(values: Mapping[str, Any], *, seq: int, bdseq: int, timestamp_ms: int)
 
 
 def data(values: Mapping[str, Any], names: list[str], *, seq: int,
-         timestamp_ms: int) -> bytes:
+         timestamp_ms: int, table: tuple[Metric, ...] = METRICS) -> bytes:
     """NDATA: the named metrics by alias only (no names), with their values."""
     p = pb.Payload(timestamp=timestamp_ms, seq=seq)
-    cur = current_values(values)
+    cur = current_values(values, table)
+    by_name = {m.name: m for m in table}
     for name in names:
-        m = BY_NAME[name]
+        m = by_name[name]
         metric = p.metrics.add(alias=m.alias, datatype=m.datatype, timestamp=timestamp_ms)
         _set(metric, m, cur[name])
     return p.SerializeToString()

@@ -95,6 +95,13 @@ class SparkplugNode:
         self.machine = machine
         self._roles = {role: getattr(signals, role, "") for role in
                        ("z_current", "x_current", "spindle_current")}
+        self._temps = [*(getattr(signals, "temperatures", ()) or ()),
+                       *([signals.ambient_temperature]
+                         if getattr(signals, "ambient_temperature", "") else [])]
+        self.table = spm.with_temperatures(getattr(signals, "temperatures", ()),
+                                           getattr(signals, "ambient_temperature", ""))
+        self._by_name = {m.name: m for m in self.table}
+        self._by_alias = {m.alias: m for m in self.table}
         self._snapshot = snapshot
         self._db = Path(db)
         self._commands = commands
@@ -141,6 +148,11 @@ class SparkplugNode:
             s = sigs.get(name) if name else None
             good = isinstance(s, Mapping) and s.get("quality") == "good"
             doc["signals"][role] = s.get("value") if good else None
+        doc["temperatures"] = {}
+        for name in self._temps:
+            s = sigs.get(name)
+            good = isinstance(s, Mapping) and s.get("quality") == "good"
+            doc["temperatures"][name] = s.get("value") if good else None
         doc["ratio"] = (snap or {}).get("ratio")
         doc["models"] = (snap or {}).get("models")
         doc["software"] = __version__
@@ -285,16 +297,17 @@ class SparkplugNode:
             return
         self._last_sample = now
         vals = self.values()
-        cur = spm.current_values(vals)
+        cur = spm.current_values(vals, self.table)
         due = now - self._last_full >= self._period_s
-        names = spm.changed(self._last, cur, period_due=due)
+        names = spm.changed(self._last, cur, period_due=due, table=self.table)
         if due:
             self._last_full = now
         if names:
             self._seq = (self._seq + 1) % 256
             self._client.publish(topic(self.group, "NDATA", self.node),
                                  spm.data(vals, names, seq=self._seq,
-                                          timestamp_ms=self._ms()), qos=0, retain=False)
+                                          timestamp_ms=self._ms(), table=self.table),
+                                 qos=0, retain=False)
             for n in names:
                 self._last[n] = cur[n]
 
@@ -304,8 +317,9 @@ class SparkplugNode:
         self._seq = 0
         self._client.publish(topic(self.group, "NBIRTH", self.node),
                              spm.birth(values, seq=0, bdseq=self.bdseq.value,
-                                       timestamp_ms=self._ms()), qos=0, retain=False)
-        self._last = spm.current_values(values)
+                                       timestamp_ms=self._ms(), table=self.table),
+                             qos=0, retain=False)
+        self._last = spm.current_values(values, self.table)
         self._last_full = self._last_sample = now
         self._born, self._rebirth = True, False
         self.births += 1
@@ -320,7 +334,8 @@ class SparkplugNode:
             log.warning("sparkplug: NCMD refused: %s", exc)
             return
         for metric in payload.metrics:
-            m = spm.BY_NAME.get(metric.name) if metric.name else spm.BY_ALIAS.get(metric.alias)
+            m = (self._by_name.get(metric.name) if metric.name
+                 else self._by_alias.get(metric.alias))
             if m is None or not m.writable:
                 log.warning("sparkplug: NCMD metric %r refused: not a writable metric",
                             (metric.name or f"alias {metric.alias}")[:64])
