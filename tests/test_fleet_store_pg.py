@@ -48,12 +48,13 @@ def batch_of(events: list[dict[str, Any]], site: str = "s1") -> Batch:
     return b
 
 
-def rollup(url: str) -> dict[tuple[str, str, str], tuple[int, float, float, int]]:
+def rollup(url: str) -> dict[tuple[str, str], tuple[int, float, float, int, int]]:
+    """(machine, day) -> cycles, oil, baseline, cycles without one, smart cycles."""
     with psycopg.connect(url) as conn:
         rows = conn.execute(
-            "SELECT machine, day::text, mode, cycles, oil_ml::float8, baseline_ml::float8,"
-            " cycles_no_baseline FROM guidelube_oil_daily").fetchall()
-    return {(m, d, mo): (c, o, b, n) for m, d, mo, c, o, b, n in rows}
+            "SELECT machine, day::text, cycles, oil_ul / 1000.0, baseline_ul / 1000.0,"
+            " cycles_no_baseline, cycles_smart FROM guidelube_oil_daily").fetchall()
+    return {(m, d): (c, float(o), float(b), n, s) for m, d, c, o, b, n, s in rows}
 
 
 def test_db_init_makes_a_versioned_partitioned_schema_and_is_idempotent(
@@ -106,10 +107,10 @@ def test_a_redelivered_batch_is_stored_once_and_the_rollup_counts_it_once(pg_url
     assert (again.new_event_ids, again.duplicates) == (["m2-2"], 2)
     assert (twice.new_event_ids, twice.duplicates) == (["m2-3"], 1)
     r = rollup(pg_url)
-    assert r[("m1", "2026-12-01", "smart")] == (2, 36.5, 108.0, 0)
-    assert r[("m1", "2026-12-02", "ordinary")] == (1, 54.0, 0.0, 1)
-    assert r[("m2", "2026-12-01", "smart")][0] == 3
-    assert r[("m2", "2026-12-01", "smart")][1] == pytest.approx(58.3, abs=1e-9)
+    assert r[("m1", "2026-12-01")] == (2, 36.5, 108.0, 0, 2)
+    assert r[("m1", "2026-12-02")] == (1, 54.0, 0.0, 1, 0)
+    assert r[("m2", "2026-12-01")][0] == 3
+    assert r[("m2", "2026-12-01")][1] == pytest.approx(58.3, abs=1e-9)
 
 
 def test_events_land_in_monthly_partitions_and_prune_drops_old_ones(pg_url: str) -> None:
@@ -132,7 +133,7 @@ def test_events_land_in_monthly_partitions_and_prune_drops_old_ones(pg_url: str)
     assert [p for t, p in store.partitions() if t == "guidelube_events"] == [
         "guidelube_events_p2026_12"]
     # the daily rollup keeps the oil of the dropped month
-    assert rollup(pg_url)[("m1", "2026-11-30", "smart")][:2] == (1, 9.0)
+    assert rollup(pg_url)[("m1", "2026-11-30")][:2] == (1, 9.0)
     store.close()
 
 

@@ -56,14 +56,17 @@ def oil_report(
     depends on --ordinary-on-s and --flow-ml-min."""
     baseline_per_cycle = ordinary_on_s * flow_ml_min / 60.0
     rows = []
-    for m, day, modes, cycles, oil, base, run_s, no_base in store.oil_days(since, machine):
+    for (m, day, cycles, smart, ordinary, shadow, other, oil, base, run_s,
+         no_base) in store.oil_days(since, machine):
         baseline = base + no_base * baseline_per_cycle
         kinds = (["machine time"] if cycles > no_base else []) + (["per cycle"] if no_base else [])
         saved = round(baseline, 3) - round(oil, 3)
+        modes = {k: v for k, v in (("ordinary", ordinary), ("other", other), ("shadow", shadow),
+                                   ("smart", smart)) if v}
         rows.append({
             "machine": m, "day": day, "cycles": cycles, "oil_ml": round(oil, 3),
             "baseline_ml": round(baseline, 3), "machine_h": round(run_s / 3600.0, 3),
-            "modes": dict(sorted(modes.items())), "baseline": " + ".join(kinds),
+            "modes": modes, "baseline": " + ".join(kinds),
             "saved_ml": round(saved, 3),
             "saved_pct": round(100.0 * saved / baseline, 1) if baseline else 0.0,
         })

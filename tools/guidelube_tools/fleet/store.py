@@ -144,9 +144,10 @@ def _next_month(d: date) -> date:
 
 
 # -- the rows the reports get ----------------------------------------------------------------
-# oil_days: (machine, day 'YYYY-MM-DD', {mode: cycles}, cycles, oil_ml, baseline_ml (of the
-# cycles that carry one), run_s (of those), cycles without a baseline)
-OilDay = tuple[str, str, dict[str, int], int, float, float, float, int]
+# oil_days: (machine, day 'YYYY-MM-DD', cycles, cycles smart, ordinary, shadow, other, oil_ml,
+# baseline_ml (of the cycles that carry one), run_s (of those), cycles without a baseline),
+# ordered by machine and day
+OilDay = tuple[str, str, int, int, int, int, int, float, float, float, int]
 
 
 def _day_start(t: float) -> float:
@@ -186,12 +187,16 @@ PG_V2 = [
     " PRIMARY KEY (event_id, time)) PARTITION BY RANGE (time)",
     "CREATE INDEX IF NOT EXISTS guidelube_events_machine_time ON guidelube_events"
     " (machine, time)",
-    # numeric sums: the same total whatever the order the events arrived in
+    # one row per machine and day (a year of 500 machines is 182,500 rows), the cycles per
+    # mode as columns; the sums in integer microlitres and milliseconds: exact, and the
+    # same whatever the order the events arrived in
     "CREATE TABLE IF NOT EXISTS guidelube_oil_daily ("
-    " machine text NOT NULL, day date NOT NULL, mode text NOT NULL, site text NOT NULL,"
-    " cycles bigint NOT NULL, oil_ml numeric NOT NULL, baseline_ml numeric NOT NULL,"
-    " run_s numeric NOT NULL, cycles_no_baseline bigint NOT NULL,"
-    " PRIMARY KEY (machine, day, mode, site))",
+    " machine text NOT NULL, day date NOT NULL, site text NOT NULL, cycles bigint NOT NULL,"
+    " cycles_smart bigint NOT NULL, cycles_ordinary bigint NOT NULL,"
+    " cycles_shadow bigint NOT NULL, cycles_other bigint NOT NULL,"
+    " oil_ul bigint NOT NULL, baseline_ul bigint NOT NULL,"
+    " run_ms bigint NOT NULL, cycles_no_baseline bigint NOT NULL,"
+    " PRIMARY KEY (machine, day))",
     "CREATE INDEX IF NOT EXISTS guidelube_oil_daily_day ON guidelube_oil_daily (day)",
     # time is the start of the sample's downsampling interval: one row per machine and
     # interval, whichever recorder got it first
@@ -209,11 +214,37 @@ PG_V2 = [
     " online boolean NOT NULL, payload jsonb NOT NULL, PRIMARY KEY (site, machine))",
 ]
 PARTITIONED = ("guidelube_events", "guidelube_telemetry", "guidelube_state")
+MODES = ("smart", "ordinary", "shadow")  # the lube event's modes; anything else is "other"
+
+ROLLUP_COLUMNS = ("machine, day, site, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
+                  " cycles_other, oil_ul, baseline_ul, run_ms, cycles_no_baseline")
+# the rollup's figures of a set of lube events, grouped by machine, day, site
+PG_ROLLUP_AGG = (
+    "machine, (time AT TIME ZONE 'UTC')::date, max(site), count(*),"
+    " count(*) FILTER (WHERE mode = 'smart'), count(*) FILTER (WHERE mode = 'ordinary'),"
+    " count(*) FILTER (WHERE mode = 'shadow'),"
+    " count(*) FILTER (WHERE mode IS NULL OR mode NOT IN ('smart', 'ordinary', 'shadow')),"
+    " coalesce(sum(round(oil_ml * 1000)::bigint), 0)::bigint,"
+    " coalesce(sum(round(baseline_ml * 1000)::bigint), 0)::bigint,"
+    " coalesce(sum(round(run_s * 1000)::bigint), 0)::bigint,"
+    " count(*) FILTER (WHERE baseline_ml IS NULL)"
+)
+PG_ROLLUP_ADD = (
+    " ON CONFLICT (machine, day) DO UPDATE SET site = excluded.site,"
+    " cycles = d.cycles + excluded.cycles,"
+    " cycles_smart = d.cycles_smart + excluded.cycles_smart,"
+    " cycles_ordinary = d.cycles_ordinary + excluded.cycles_ordinary,"
+    " cycles_shadow = d.cycles_shadow + excluded.cycles_shadow,"
+    " cycles_other = d.cycles_other + excluded.cycles_other,"
+    " oil_ul = d.oil_ul + excluded.oil_ul, baseline_ul = d.baseline_ul + excluded.baseline_ul,"
+    " run_ms = d.run_ms + excluded.run_ms,"
+    " cycles_no_baseline = d.cycles_no_baseline + excluded.cycles_no_baseline"
+)
 
 _UNNEST_EVENTS = (
-    "SELECT * FROM unnest(%s::timestamptz[], %s::text[], %s::text[], %s::text[], %s::text[],"
-    " %s::bigint[], %s::text[], %s::smallint[], %s::float8[], %s::float8[], %s::float8[],"
-    " %s::jsonb[], %s::timestamptz[]) AS b(time, event_id, site, machine, kind, seq, mode,"
+    "SELECT * FROM unnest(%b::timestamptz[], %b::text[], %b::text[], %b::text[], %b::text[],"
+    " %b::bigint[], %b::text[], %b::smallint[], %b::float8[], %b::float8[], %b::float8[],"
+    " %b::jsonb[], %b::timestamptz[]) AS b(time, event_id, site, machine, kind, seq, mode,"
     " level, oil_ml, baseline_ml, run_s, payload, received_at)"
 )
 # One statement: the events really inserted (RETURNING skips the conflicts) feed the
@@ -223,55 +254,41 @@ PG_WRITE_EVENTS = (
     " mode, level, oil_ml, baseline_ml, run_s, payload, received_at) " + _UNNEST_EVENTS +
     " ON CONFLICT DO NOTHING RETURNING event_id, time, site, machine, kind, mode, oil_ml,"
     " baseline_ml, run_s),"
-    " up AS (INSERT INTO guidelube_oil_daily AS d (machine, day, mode, site, cycles, oil_ml,"
-    " baseline_ml, run_s, cycles_no_baseline)"
-    " SELECT machine, (time AT TIME ZONE 'UTC')::date, coalesce(mode, '?'), site, count(*),"
-    " coalesce(sum(oil_ml::numeric), 0), coalesce(sum(baseline_ml::numeric), 0),"
-    " coalesce(sum(run_s::numeric), 0), count(*) FILTER (WHERE baseline_ml IS NULL)"
-    " FROM ins WHERE kind = 'lube' GROUP BY 1, 2, 3, 4 ORDER BY 1, 2, 3, 4"
-    " ON CONFLICT (machine, day, mode, site) DO UPDATE SET cycles = d.cycles + excluded.cycles,"
-    " oil_ml = d.oil_ml + excluded.oil_ml, baseline_ml = d.baseline_ml + excluded.baseline_ml,"
-    " run_s = d.run_s + excluded.run_s,"
-    " cycles_no_baseline = d.cycles_no_baseline + excluded.cycles_no_baseline)"
+    " up AS (INSERT INTO guidelube_oil_daily AS d (" + ROLLUP_COLUMNS + ")"
+    " SELECT " + PG_ROLLUP_AGG + " FROM ins WHERE kind = 'lube' GROUP BY 1, 2"
+    " ORDER BY 1, 2, 3" + PG_ROLLUP_ADD + ")"
     " SELECT event_id FROM ins"
 )
 PG_WRITE_TELEMETRY = (
     "INSERT INTO guidelube_telemetry (time, machine, site, sample_time, seq, level, pri_s,"
-    " im_a, payload) SELECT * FROM unnest(%s::timestamptz[], %s::text[], %s::text[],"
-    " %s::timestamptz[], %s::bigint[], %s::smallint[], %s::float8[], %s::float8[],"
-    " %s::jsonb[]) ON CONFLICT DO NOTHING"
+    " im_a, payload) SELECT * FROM unnest(%b::timestamptz[], %b::text[], %b::text[],"
+    " %b::timestamptz[], %b::bigint[], %b::smallint[], %b::float8[], %b::float8[],"
+    " %b::jsonb[]) ON CONFLICT DO NOTHING"
 )
 PG_WRITE_STATE = (
     "INSERT INTO guidelube_state (time, machine, site, sample_time, online, payload)"
-    " SELECT * FROM unnest(%s::timestamptz[], %s::text[], %s::text[], %s::timestamptz[],"
-    " %s::bool[], %s::jsonb[]) ON CONFLICT DO NOTHING"
+    " SELECT * FROM unnest(%b::timestamptz[], %b::text[], %b::text[], %b::timestamptz[],"
+    " %b::bool[], %b::jsonb[]) ON CONFLICT DO NOTHING"
 )
 PG_WRITE_STATE_LAST = (
     "INSERT INTO guidelube_state_last AS s (site, machine, time, online, payload)"
-    " SELECT * FROM unnest(%s::text[], %s::text[], %s::timestamptz[], %s::bool[],"
-    " %s::jsonb[]) ON CONFLICT (site, machine) DO UPDATE SET time = excluded.time,"
+    " SELECT * FROM unnest(%b::text[], %b::text[], %b::timestamptz[], %b::bool[],"
+    " %b::jsonb[]) ON CONFLICT (site, machine) DO UPDATE SET time = excluded.time,"
     " online = excluded.online, payload = excluded.payload WHERE excluded.time >= s.time"
 )
-# Oil per machine and day: whole days from the rollup, the first (partial) day from the raw
-# events after `since`, summed per machine and day with the cycles per mode.
-PG_OIL = (
-    "WITH parts AS ("
-    " SELECT machine, day, mode, cycles, oil_ml, baseline_ml, run_s, cycles_no_baseline"
-    " FROM guidelube_oil_daily WHERE day >= %(first_full_day)s AND (%(machine)s::text IS NULL"
-    " OR machine = %(machine)s)"
-    " UNION ALL"
-    " SELECT machine, (time AT TIME ZONE 'UTC')::date, coalesce(mode, '?'), count(*),"
-    " coalesce(sum(oil_ml::numeric), 0), coalesce(sum(baseline_ml::numeric), 0),"
-    " coalesce(sum(run_s::numeric), 0), count(*) FILTER (WHERE baseline_ml IS NULL)"
-    " FROM guidelube_events WHERE kind = 'lube' AND time >= %(since)s"
-    " AND time < %(first_full)s AND (%(machine)s::text IS NULL OR machine = %(machine)s)"
-    " GROUP BY 1, 2, 3),"
-    " modes AS (SELECT machine, day, mode, sum(cycles) AS cycles, sum(oil_ml) AS oil_ml,"
-    " sum(baseline_ml) AS baseline_ml, sum(run_s) AS run_s,"
-    " sum(cycles_no_baseline) AS nobase FROM parts GROUP BY 1, 2, 3)"
-    " SELECT machine, to_char(day, 'YYYY-MM-DD'), json_object_agg(mode, cycles)::text,"
-    " sum(cycles)::bigint, sum(oil_ml)::float8, sum(baseline_ml)::float8,"
-    " sum(run_s)::float8, sum(nobase)::bigint FROM modes GROUP BY 1, 2 ORDER BY 1, 2"
+# Oil per machine and day: whole days from the rollup (one row per machine and day), and
+# the first, partial day (when --since is not a midnight) from the raw events
+PG_OIL_ROLLUP = (
+    "SELECT machine, day::text, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
+    " cycles_other, oil_ul::float8 / 1000, baseline_ul::float8 / 1000, run_ms::float8 / 1000,"
+    " cycles_no_baseline FROM guidelube_oil_daily WHERE day >= %(first_full_day)s{machine}"
+)
+PG_OIL_PARTIAL = (
+    "SELECT machine, day::text, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
+    " cycles_other, oil_ul::float8 / 1000, baseline_ul::float8 / 1000, run_ms::float8 / 1000,"
+    " cycles_no_baseline FROM (SELECT " + PG_ROLLUP_AGG + " FROM guidelube_events"
+    " WHERE kind = 'lube' AND time >= %(since)s AND time < %(first_full)s{machine}"
+    " GROUP BY 1, 2) AS p (" + ROLLUP_COLUMNS + ")"
 )
 
 
@@ -397,14 +414,8 @@ class PostgresStore(Store):
                 f" p - '{{{','.join(EVENT_COLUMNS)}}}'::text[],"
                 " to_timestamp(received_at) FROM old ON CONFLICT DO NOTHING"
                 " RETURNING time, site, machine, kind, mode, oil_ml, baseline_ml, run_s)"
-                " INSERT INTO guidelube_oil_daily (machine, day, mode, site, cycles, oil_ml,"
-                " baseline_ml, run_s, cycles_no_baseline)"
-                " SELECT machine, (time AT TIME ZONE 'UTC')::date, coalesce(mode, '?'), site,"
-                " count(*), coalesce(sum(oil_ml::numeric), 0),"
-                " coalesce(sum(baseline_ml::numeric) FILTER (WHERE run_s IS NOT NULL), 0),"
-                " coalesce(sum(run_s::numeric) FILTER (WHERE baseline_ml IS NOT NULL), 0),"
-                " count(*) FILTER (WHERE baseline_ml IS NULL OR run_s IS NULL)"
-                " FROM ins WHERE kind = 'lube' GROUP BY 1, 2, 3, 4"
+                " INSERT INTO guidelube_oil_daily (" + ROLLUP_COLUMNS + ")"
+                " SELECT " + PG_ROLLUP_AGG + " FROM ins WHERE kind = 'lube' GROUP BY 1, 2"
             )
             self.conn.execute("DROP TABLE guidelube_events_v1")
             self.conn.execute(
@@ -510,7 +521,7 @@ class PostgresStore(Store):
         new: list[str] = []
         ev = sorted({e.event_id: e for e in batch.events}.values(), key=lambda e: e.event_id)
         if ev:
-            cur = self.conn.execute(PG_WRITE_EVENTS, (
+            cur = self.conn.execute(PG_WRITE_EVENTS, binary=True, params=(
                 [datetime.fromtimestamp(e.time, UTC) for e in ev], [e.event_id for e in ev],
                 [e.site for e in ev], [e.machine for e in ev], [e.kind for e in ev],
                 [e.seq for e in ev], [e.mode for e in ev], [e.level for e in ev],
@@ -521,7 +532,7 @@ class PostgresStore(Store):
             new = [str(r[0]) for r in cur.fetchall()]
         tele_n = 0
         if tele:
-            cur = self.conn.execute(PG_WRITE_TELEMETRY, (
+            cur = self.conn.execute(PG_WRITE_TELEMETRY, binary=True, params=(
                 [datetime.fromtimestamp(_bucket(t.time, every_t), UTC) for t in tele],
                 [t.machine for t in tele], [t.site for t in tele],
                 [datetime.fromtimestamp(t.time, UTC) for t in tele], [t.seq for t in tele],
@@ -532,7 +543,7 @@ class PostgresStore(Store):
         state_n = 0
         if states:
             if every_s > 0:
-                cur = self.conn.execute(PG_WRITE_STATE, (
+                cur = self.conn.execute(PG_WRITE_STATE, binary=True, params=(
                     [datetime.fromtimestamp(_bucket(s.time, every_s), UTC) for s in states],
                     [s.machine for s in states], [s.site for s in states],
                     [datetime.fromtimestamp(s.time, UTC) for s in states],
@@ -545,7 +556,7 @@ class PostgresStore(Store):
                 if k not in last or s.time >= last[k].time:
                     last[k] = s
             rows = [last[k] for k in sorted(last)]
-            self.conn.execute(PG_WRITE_STATE_LAST, (
+            self.conn.execute(PG_WRITE_STATE_LAST, binary=True, params=(
                 [s.site for s in rows], [s.machine for s in rows],
                 [datetime.fromtimestamp(s.time, UTC) for s in rows],
                 [s.online for s in rows], [Jsonb(s.payload) for s in rows],
@@ -561,9 +572,14 @@ class PostgresStore(Store):
                   "first_full": datetime.fromtimestamp(first_full, UTC),
                   "first_full_day": datetime.fromtimestamp(first_full, UTC).date(),
                   "machine": machine}
-        rows = self.conn.execute(PG_OIL, params).fetchall()
-        return [(m, d, json.loads(modes), int(c), float(o), float(b), float(r), int(n))
-                for m, d, modes, c, o, b, r, n in rows]
+        # no `machine = %s OR %s IS NULL`: a prepared plan could not use the index with it
+        only = " AND machine = %(machine)s" if machine else ""
+        sql = PG_OIL_ROLLUP.format(machine=only)
+        if first_full > since:
+            sql += " UNION ALL " + PG_OIL_PARTIAL.format(machine=only)
+        rows = self.conn.execute(sql, params, binary=True).fetchall()
+        rows.sort()  # here, not in SQL: a third of the time for a year of a fleet
+        return rows
 
     def last_states(self, site: str | None = None) -> list[dict[str, Any]]:
         rows = self.conn.execute(
@@ -616,10 +632,11 @@ SQLITE_V2 = [
     " (machine, time)",
     "CREATE INDEX IF NOT EXISTS guidelube_events_time ON guidelube_events (time)",
     "CREATE TABLE IF NOT EXISTS guidelube_oil_daily ("
-    " machine TEXT NOT NULL, day TEXT NOT NULL, mode TEXT NOT NULL, site TEXT NOT NULL,"
-    " cycles INTEGER NOT NULL, oil_ml REAL NOT NULL, baseline_ml REAL NOT NULL,"
-    " run_s REAL NOT NULL, cycles_no_baseline INTEGER NOT NULL,"
-    " PRIMARY KEY (machine, day, mode, site))",
+    " machine TEXT NOT NULL, day TEXT NOT NULL, site TEXT NOT NULL, cycles INTEGER NOT NULL,"
+    " cycles_smart INTEGER NOT NULL, cycles_ordinary INTEGER NOT NULL,"
+    " cycles_shadow INTEGER NOT NULL, cycles_other INTEGER NOT NULL, oil_ul INTEGER NOT NULL,"
+    " baseline_ul INTEGER NOT NULL, run_ms INTEGER NOT NULL, cycles_no_baseline INTEGER NOT NULL,"
+    " PRIMARY KEY (machine, day))",
     "CREATE TABLE IF NOT EXISTS guidelube_telemetry ("
     " time REAL NOT NULL, machine TEXT NOT NULL, site TEXT NOT NULL, sample_time REAL NOT NULL,"
     " seq INTEGER NOT NULL, level INTEGER, pri_s REAL, im_a REAL, payload TEXT,"
@@ -632,12 +649,16 @@ SQLITE_V2 = [
     " payload TEXT NOT NULL, PRIMARY KEY (site, machine))",
 ]
 SQLITE_ROLLUP_UPSERT = (
-    "INSERT INTO guidelube_oil_daily AS d (machine, day, mode, site, cycles, oil_ml,"
-    " baseline_ml, run_s, cycles_no_baseline) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)"
-    " ON CONFLICT (machine, day, mode, site) DO UPDATE SET cycles = d.cycles + excluded.cycles,"
-    " oil_ml = d.oil_ml + excluded.oil_ml, baseline_ml = d.baseline_ml + excluded.baseline_ml,"
-    " run_s = d.run_s + excluded.run_s,"
-    " cycles_no_baseline = d.cycles_no_baseline + excluded.cycles_no_baseline"
+    "INSERT INTO guidelube_oil_daily AS d (" + ROLLUP_COLUMNS + ")"
+    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)" + PG_ROLLUP_ADD
+)
+# the rollup's figures of the raw events, per machine, day and site (the partial first day)
+SQLITE_ROLLUP_AGG = (
+    "machine, date(time, 'unixepoch'), max(site), count(*), sum(mode IS 'smart'),"
+    " sum(mode IS 'ordinary'), sum(mode IS 'shadow'),"
+    " sum(mode IS NULL OR mode NOT IN ('smart', 'ordinary', 'shadow')),"
+    " coalesce(sum(round(oil_ml * 1000)), 0), coalesce(sum(round(baseline_ml * 1000)), 0),"
+    " coalesce(sum(round(run_s * 1000)), 0), sum(baseline_ml IS NULL)"
 )
 
 
@@ -777,7 +798,8 @@ class SqliteStore(Store):
 
     def _insert_events(self, events: Sequence[EventRow]) -> list[str]:
         new = []
-        rollup: dict[tuple[str, str, str, str], list[float]] = {}
+        rollup: dict[tuple[str, str], list[int]] = {}
+        sites: dict[tuple[str, str], str] = {}
         for e in events:
             cur = self.conn.execute(
                 "INSERT INTO guidelube_events (event_id, site, machine, kind, seq, time, mode,"
@@ -793,17 +815,19 @@ class SqliteStore(Store):
             if e.kind != "lube":
                 continue
             day = datetime.fromtimestamp(e.time, UTC).date().isoformat()
-            acc = rollup.setdefault((e.machine, day, e.mode or "?", e.site), [0, 0, 0, 0, 0])
+            # cycles, smart, ordinary, shadow, other, oil, baseline, run_s, no baseline
+            acc = rollup.setdefault((e.machine, day), [0] * 9)
+            sites[(e.machine, day)] = e.site
             acc[0] += 1
-            acc[1] += e.oil_ml or 0.0
+            acc[1 + (MODES.index(e.mode) if e.mode in MODES else 3)] += 1
+            acc[5] += round((e.oil_ml or 0.0) * 1000)
             if e.baseline_ml is None:
-                acc[4] += 1
+                acc[8] += 1
             else:
-                acc[2] += e.baseline_ml
-                acc[3] += e.run_s or 0.0
+                acc[6] += round(e.baseline_ml * 1000)
+                acc[7] += round((e.run_s or 0.0) * 1000)
         self.conn.executemany(SQLITE_ROLLUP_UPSERT,
-                              [(*k, int(v[0]), v[1], v[2], v[3], int(v[4]))
-                               for k, v in sorted(rollup.items())])
+                              [(*k, sites[k], *v) for k, v in sorted(rollup.items())])
         return new
 
     def write(self, batch: Batch) -> Written:
@@ -847,25 +871,20 @@ class SqliteStore(Store):
         if first_full < since:
             first_full += 86400.0
         first_day = datetime.fromtimestamp(first_full, UTC).date().isoformat()
+        params = {"first_day": first_day, "since": since, "first_full": first_full,
+                  "machine": machine}
+        parts = ("SELECT " + ROLLUP_COLUMNS + " FROM guidelube_oil_daily"
+                 " WHERE day >= :first_day AND (:machine IS NULL OR machine = :machine)")
+        if first_full > since:
+            parts += (" UNION ALL SELECT " + SQLITE_ROLLUP_AGG + " FROM guidelube_events"
+                      " WHERE kind = 'lube' AND time >= :since AND time < :first_full"
+                      " AND (:machine IS NULL OR machine = :machine) GROUP BY 1, 2")
         rows = self.conn.execute(
-            "WITH parts AS (SELECT machine, day, mode, cycles, oil_ml, baseline_ml, run_s,"
-            " cycles_no_baseline FROM guidelube_oil_daily WHERE day >= :first_day"
-            " AND (:machine IS NULL OR machine = :machine)"
-            " UNION ALL SELECT machine, date(time, 'unixepoch'), coalesce(mode, '?'), count(*),"
-            " total(oil_ml), total(baseline_ml), total(run_s),"
-            " sum(baseline_ml IS NULL) FROM guidelube_events WHERE kind = 'lube'"
-            " AND time >= :since AND time < :first_full"
-            " AND (:machine IS NULL OR machine = :machine) GROUP BY 1, 2, 3),"
-            " modes AS (SELECT machine, day, mode, sum(cycles) AS cycles, total(oil_ml) AS oil,"
-            " total(baseline_ml) AS base, total(run_s) AS run, sum(cycles_no_baseline) AS nb"
-            " FROM parts GROUP BY 1, 2, 3)"
-            " SELECT machine, day, json_group_object(mode, cycles), sum(cycles), total(oil),"
-            " total(base), total(run), sum(nb) FROM modes GROUP BY 1, 2 ORDER BY 1, 2",
-            {"first_day": first_day, "since": since, "first_full": first_full,
-             "machine": machine},
+            "SELECT machine, day, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
+            " cycles_other, oil_ul / 1000.0, baseline_ul / 1000.0, run_ms / 1000.0,"
+            f" cycles_no_baseline FROM ({parts}) ORDER BY machine, day", params,
         ).fetchall()
-        return [(m, d, json.loads(modes), int(c), float(o), float(b), float(r), int(n))
-                for m, d, modes, c, o, b, r, n in rows]
+        return [tuple(r) for r in rows]
 
     def last_states(self, site: str | None = None) -> list[dict[str, Any]]:
         rows = self.conn.execute(

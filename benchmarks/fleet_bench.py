@@ -1,0 +1,405 @@
+"""The fleet store, measured: ingest, recorders through a real Mosquitto, and the reports.
+
+    .venv/bin/python benchmarks/fleet_bench.py [--machines 500] [--days 30] [--backlog-days 3]
+
+1. Ingest without the broker, on a private PostgreSQL cluster (durable: fsync on), against
+   the recorder's previous store in the same run (one INSERT and commit per event into an
+   unpartitioned table with a 700-byte JSON payload column).
+2. The load: N machines x D days of the independent publisher's events (tests/fleet_load.py,
+   288 lube events per machine-day, one in 20 sent twice, telemetry hourly, state daily)
+   through Mosquitto into two `guidelube fleet record --db postgresql://...` processes.
+   The first `--backlog-days` are published while the recorders are away (their sessions
+   queue them) and timed as they catch up; the rest is published live and timed as the
+   recorders keep up. Every count and sum is then checked against what was published.
+   The publisher writes MQTT 3.1.1 packets on a raw socket (QoS 1, a window of unacked
+   PUBLISHes): paho's own publisher tops out near 1,000 msg/s on this machine, which would
+   measure paho, not the recorders.
+3. The reports on the loaded store: `guidelube fleet oil --json` as a user runs it (the
+   whole command), its query alone, one machine's raw events; then a year: the rollup of
+   500 machines x 365 days and a year of raw events of 20 machines, with
+   the raw aggregate over all events as the peer the rollup replaces.
+
+Prints a Markdown table; benchmarks/RESULTS-fleet.md holds a run. Not run by the tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import socket
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import UTC, datetime
+from decimal import Decimal
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+import psycopg  # noqa: E402
+from fleet_load import START, Truth, messages  # noqa: E402
+from guidelube_tools.fleet.record import parse_message  # noqa: E402
+from guidelube_tools.fleet.store import Batch, PostgresStore  # noqa: E402
+from mqtt_helpers import Broker  # noqa: E402
+from pg_helpers import PgCluster  # noqa: E402
+
+CLI = [sys.executable, "-m", "guidelube.cli"]
+DAY = 86400
+
+
+# -- a raw MQTT 3.1.1 publisher --------------------------------------------------------------
+def _varlen(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        n, d = divmod(n, 128)
+        out.append(d | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _str(s: bytes) -> bytes:
+    return struct.pack("!H", len(s)) + s
+
+
+class RawPublisher:
+    """QoS 1 PUBLISHes pipelined on one socket, at most `window` without their PUBACK."""
+
+    def __init__(self, port: int, client_id: str, window: int = 2000) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port))
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        body = _str(b"MQTT") + bytes([4, 0x02]) + struct.pack("!H", 60) + _str(client_id.encode())
+        self.sock.sendall(b"\x10" + _varlen(len(body)) + body)
+        ack = self._read(4)
+        assert ack[0] == 0x20 and ack[3] == 0, f"CONNACK {ack!r}"
+        self.window, self.unacked, self.next_id = window, 0, 1
+        self.buf = bytearray()
+        self.out: list[bytes] = []
+
+    def _read(self, n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            chunk = self.sock.recv(n - len(data))
+            assert chunk, "broker closed the connection"
+            data += chunk
+        return data
+
+    def publish(self, topic: str, payload: bytes, retain: bool = False) -> None:
+        pid = self.next_id
+        self.next_id = pid % 65535 + 1
+        body = _str(topic.encode()) + struct.pack("!H", pid) + payload
+        self.out.append(bytes([0x32 | int(retain)]) + _varlen(len(body)) + body)
+        self.unacked += 1
+        if len(self.out) >= 200:
+            self._send()
+        while self.unacked >= self.window:
+            self._acks(block=True)
+
+    def _send(self) -> None:
+        self.sock.sendall(b"".join(self.out))
+        self.out.clear()
+
+    def _acks(self, block: bool) -> None:
+        self.sock.setblocking(block)
+        try:
+            data = self.sock.recv(65536)
+        except BlockingIOError:
+            return
+        finally:
+            self.sock.setblocking(True)
+        assert data, "broker closed the connection"
+        self.buf += data
+        n = len(self.buf) // 4
+        assert all(self.buf[i * 4] == 0x40 for i in range(n)), "not a PUBACK"
+        del self.buf[: n * 4]
+        self.unacked -= n
+
+    def flush(self) -> None:
+        self._send()
+        while self.unacked:
+            self._acks(block=True)
+
+    def close(self) -> None:
+        self.flush()
+        self.sock.sendall(b"\xe0\x00")
+        self.sock.close()
+
+
+# -- helpers ---------------------------------------------------------------------------------
+def median_ms(fn: Any, n: int) -> float:
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1000)
+    return statistics.median(out)
+
+
+def recorder(port: int, url: str, name: str, err: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [*CLI, "fleet", "record", "--broker", f"mqtt://127.0.0.1:{port}", "--db", url,
+         "--client-id", name, "--progress", "--json"],
+        stdout=subprocess.PIPE, stderr=open(err, "wb"))  # noqa: SIM115
+
+
+def handled(errs: list[Path]) -> int:
+    total = 0
+    for e in errs:
+        lines = [ln for ln in e.read_text().splitlines() if ln.startswith("{")]
+        if lines:
+            c = json.loads(lines[-1])
+            total += c["stored"] + c["duplicates"]
+    return total
+
+
+def wait_handled(errs: list[Path], n: int, procs: list[subprocess.Popen[bytes]]) -> None:
+    while handled(errs) < n:
+        for p in procs:
+            assert p.poll() is None, f"recorder exited {p.returncode}"
+        time.sleep(0.05)
+
+
+def stop(procs: list[subprocess.Popen[bytes]]) -> list[dict[str, int]]:
+    for p in procs:
+        p.send_signal(signal.SIGTERM)
+    return [json.loads(p.communicate(timeout=120)[0]) for p in procs]
+
+
+# -- 1. ingest -------------------------------------------------------------------------------
+def bench_ingest(pg: PgCluster, n_events: int) -> dict[str, float]:
+    db = pg.create_database()
+    url = pg.url(db)
+    msgs = [m for m in messages(500, 1, 288, 0, 7) if m[3] is not None][:n_events]
+    rows = [parse_message(t, p, time.time()) for t, p, _r, _b in msgs]
+    store = PostgresStore(url)
+    out: dict[str, float] = {}
+    t = time.perf_counter()
+    for i in range(0, len(rows), 1000):
+        b = Batch(events=rows[i:i + 1000])  # type: ignore[arg-type]
+        store.write(b)
+    out["batched"] = len(rows) / (time.perf_counter() - t)
+    t = time.perf_counter()
+    for i in range(0, len(rows), 1000):
+        store.write(Batch(events=rows[i:i + 1000]))  # type: ignore[arg-type]
+    out["redelivered"] = len(rows) / (time.perf_counter() - t)
+    with psycopg.connect(url) as c:
+        cycles = c.execute("SELECT sum(cycles) FROM guidelube_oil_daily").fetchone()[0]
+    assert cycles == len(rows), (cycles, len(rows))  # the redelivery counted nothing
+    store.close()
+    # the previous store: one INSERT and commit per event, a JSON payload column
+    with psycopg.connect(url, autocommit=True) as c:
+        c.execute("CREATE TABLE v1_events (event_id TEXT PRIMARY KEY, site TEXT NOT NULL,"
+                  " machine TEXT NOT NULL, kind TEXT NOT NULL, seq BIGINT NOT NULL,"
+                  " time DOUBLE PRECISION NOT NULL, mode TEXT, oil_ml DOUBLE PRECISION,"
+                  " payload TEXT NOT NULL, received_at DOUBLE PRECISION NOT NULL)")
+        c.execute("CREATE INDEX ON v1_events (machine, time)")
+        few = msgs[:3000]
+        t = time.perf_counter()
+        for topic, _payload, _r, body in few:
+            assert body is not None
+            c.execute("INSERT INTO v1_events VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s)"
+                      " ON CONFLICT (event_id) DO NOTHING",
+                      (body["event_id"], topic.split("/")[2], body["machine"], "lube",
+                       body["seq"], body["time"], body["mode"], body["oil_ml"],
+                       json.dumps(body, sort_keys=True), time.time()))
+        out["per_event"] = len(few) / (time.perf_counter() - t)
+    pg.drop_database(db)
+    return out
+
+
+# -- 2. the load -----------------------------------------------------------------------------
+def bench_load(pg: PgCluster, url: str, machines: int, days: int, backlog_days: int,
+               tmp: Path) -> dict[str, Any]:
+    truth = Truth()
+    published = {"events": 0, "duplicates": 0, "messages": 0}
+    gen = messages(machines, days, 288, 20, 1)
+    split = START + backlog_days * DAY
+    out: dict[str, Any] = {}
+    with Broker(tmp / "broker", persist=True) as broker:
+        errs = [tmp / "rec-0.err", tmp / "rec-1.err"]
+        names = [f"bench-rec-{i}-{os.getpid()}" for i in range(2)]
+        # the recorders' sessions exist, then they go away
+        procs = [recorder(broker.port, url, n, e) for n, e in zip(names, errs, strict=True)]
+        while not all(e.exists() and "{" in e.read_text() for e in errs):
+            time.sleep(0.05)
+        stop(procs)
+        for e in errs:
+            e.unlink()
+        pub = RawPublisher(broker.port, f"bench-pub-{os.getpid()}")
+        held = None
+
+        def send(topic: str, payload: bytes, retain: bool, body: Any) -> None:
+            pub.publish(topic, payload, retain)
+            published["messages"] += 1
+            if body is not None:
+                truth.add(body)
+                published["events"] += 1
+            elif topic.endswith("/event/lube"):
+                published["duplicates"] += 1
+
+        t = time.perf_counter()
+        for m in gen:
+            if m[3] is not None and m[3]["time"] >= split:
+                held = m
+                break
+            send(*m)
+        pub.flush()
+        out["backlog_publish_s"] = time.perf_counter() - t
+        backlog = published["events"] + published["duplicates"]
+        out["backlog_events"] = backlog
+        out["backlog_messages"] = published["messages"]
+        t = time.perf_counter()
+        procs = [recorder(broker.port, url, n, e) for n, e in zip(names, errs, strict=True)]
+        wait_handled(errs, backlog, procs)
+        out["catch_up_s"] = time.perf_counter() - t
+        # live: the rest while the recorders run
+        before = published["messages"]
+        t = time.perf_counter()
+        if held is not None:
+            send(*held)
+            for m in gen:
+                send(*m)
+        pub.close()
+        out["live_publish_s"] = time.perf_counter() - t
+        total = published["events"] + published["duplicates"]
+        wait_handled(errs, total, procs)
+        out["live_s"] = time.perf_counter() - t
+        out["live_events"] = total - backlog
+        out["live_messages"] = published["messages"] - before
+        counts = stop(procs)
+    out["published"] = published
+    out["counts"] = counts
+    out["truth"] = truth
+    return out
+
+
+def check(url: str, truth: Truth, published: dict[str, int], counts: list[dict[str, int]]
+          ) -> dict[str, Any]:
+    assert sum(c["stored"] for c in counts) == published["events"]
+    assert sum(c["duplicates"] for c in counts) == published["duplicates"]
+    done = subprocess.run([*CLI, "fleet", "oil", "--db", url, "--since", "2026-10-01",
+                           "--json"], capture_output=True, text=True, check=True)
+    report = {f"{r['machine']} {r['day']}": r for r in json.loads(done.stdout)}
+    assert set(report) == set(truth.days)
+    for key, want in truth.days.items():
+        got = report[key]
+        assert got["cycles"] == want["cycles"], key
+        assert Decimal(str(got["oil_ml"])) == want["oil_ml"], key
+        assert Decimal(str(got["baseline_ml"])) == want["baseline_ml"] + 54 * want["no_base"]
+    return {"machine_days": len(report),
+            "oil_ml": str(sum((v["oil_ml"] for v in truth.days.values()), Decimal(0)))}
+
+
+# -- 3. the reports --------------------------------------------------------------------------
+def bench_reports(url: str, days: int) -> dict[str, float]:
+    store = PostgresStore(url)
+    out: dict[str, float] = {}
+    since = START
+    out["oil_all_query_ms"] = median_ms(lambda: store.oil_days(since), 9)
+    out["oil_one_query_ms"] = median_ms(lambda: store.oil_days(since, "m250"), 21)
+    with psycopg.connect(url) as c:
+        raw_all = ("SELECT machine, (time AT TIME ZONE 'UTC')::date, count(*), sum(oil_ml)"
+                   " FROM guidelube_events WHERE kind = 'lube' AND time >= %s GROUP BY 1, 2")
+        out["raw_all_ms"] = median_ms(
+            lambda: c.execute(raw_all, (datetime.fromtimestamp(since, UTC),)).fetchall(), 3)
+        raw_one = ("SELECT (time AT TIME ZONE 'UTC')::date, count(*), sum(oil_ml),"
+                   " sum(baseline_ml) FROM guidelube_events WHERE machine = 'm250'"
+                   " AND kind = 'lube' AND time >= %s GROUP BY 1")
+        out["raw_one_ms"] = median_ms(
+            lambda: c.execute(raw_one, (datetime.fromtimestamp(since, UTC),)).fetchall(), 21)
+        size = c.execute("SELECT sum(pg_total_relation_size(c.oid)) FROM pg_inherits i JOIN"
+                         " pg_class c ON c.oid = i.inhrelid WHERE i.inhparent ="
+                         " 'guidelube_events'::regclass").fetchone()[0]
+        out["events_mb"] = float(size) / 2**20
+    store.close()
+    walls = []
+    for _ in range(5):
+        t = time.perf_counter()
+        subprocess.run([*CLI, "fleet", "oil", "--db", url, "--since", "2026-11-01", "--json"],
+                       capture_output=True, check=True)
+        walls.append(time.perf_counter() - t)
+    out["oil_command_s"] = statistics.median(walls)
+    return out
+
+
+def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, float]:
+    """A year: the rollup of 500 machines (182,500 rows) and raw events of a few machines."""
+    db = pg.create_database()
+    url = pg.url(db)
+    PostgresStore(url).close()
+    start = datetime(2026, 1, 1, tzinfo=UTC)
+    with psycopg.connect(url, autocommit=True) as c:
+        c.execute(
+            "INSERT INTO guidelube_oil_daily (machine, day, site, cycles, cycles_smart,"
+            " cycles_ordinary, cycles_shadow, cycles_other, oil_ul, baseline_ul, run_ms,"
+            " cycles_no_baseline) SELECT 'm' || lpad(m::text, 3, '0'), %s::date + d,"
+            " 'site' || (m %% 4), 288, 230, 58, 0, 0, 288 * 30100, 288 * 30000, 288 * 300000, 0"
+            " FROM generate_series(0, 499) m, generate_series(0, 364) d", (start.date(),))
+        for month in range(1, 13):
+            c.execute(f"CREATE TABLE guidelube_events_p2026_{month:02d} PARTITION OF"
+                      f" guidelube_events FOR VALUES FROM ('2026-{month:02d}-01+00') TO"
+                      f" ('{2026 + (month == 12)}-{month % 12 + 1:02d}-01+00')")
+        # a year of raw events (288 cycles a day) of `raw_machines` machines: one machine's
+        # year is read among the others'
+        c.execute(
+            "INSERT INTO guidelube_events (time, event_id, site, machine, kind, seq, mode,"
+            " level, oil_ml, baseline_ml, run_s, payload, received_at)"
+            " SELECT %s::timestamptz + (i * 300 + m) * interval '1 second',"
+            " 'm' || m || '-' || i, 'site0', 'm' || lpad(m::text, 3, '0'), 'lube', i, 'smart',"
+            " 2, 30.1, 30.0, 300, NULL, now() FROM generate_series(0, 105119) i,"
+            " generate_series(0, %s) m", (start, raw_machines - 1))
+        c.execute("ANALYZE")
+        store = PostgresStore(url)
+        since = start.timestamp()
+        out = {"year_all_rollup_ms": median_ms(lambda: store.oil_days(since), 9),
+               "year_one_rollup_ms": median_ms(lambda: store.oil_days(since, "m007"), 21)}
+        raw_one = ("SELECT (time AT TIME ZONE 'UTC')::date, count(*), sum(oil_ml),"
+                   " sum(baseline_ml) FROM guidelube_events WHERE machine = 'm007'"
+                   " AND kind = 'lube' AND time >= %s GROUP BY 1")
+        out["year_one_raw_ms"] = median_ms(lambda: c.execute(raw_one, (start,)).fetchall(), 9)
+        rows = c.execute("SELECT count(*) FROM guidelube_oil_daily").fetchone()[0]
+        size = c.execute("SELECT pg_total_relation_size('guidelube_oil_daily')").fetchone()[0]
+        out["rollup_rows"] = float(rows)
+        out["rollup_mb"] = float(size) / 2**20
+        store.close()
+    pg.drop_database(db)
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--machines", type=int, default=500)
+    p.add_argument("--days", type=int, default=30)
+    p.add_argument("--backlog-days", type=int, default=3)
+    p.add_argument("--ingest-events", type=int, default=100_000)
+    p.add_argument("--year-raw-machines", type=int, default=20)
+    a = p.parse_args()
+    res: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory() as tmp, PgCluster(durable=True) as pg:
+        res["ingest"] = bench_ingest(pg, a.ingest_events)
+        print(json.dumps(res["ingest"]), flush=True)
+        db = pg.create_database()
+        url = pg.url(db)
+        load = bench_load(pg, url, a.machines, a.days, a.backlog_days, Path(tmp))
+        res["load"] = {k: v for k, v in load.items() if k != "truth"}
+        print(json.dumps(res["load"]), flush=True)
+        res["check"] = check(url, load["truth"], load["published"], load["counts"])
+        print(json.dumps(res["check"]), flush=True)
+        res["reports"] = bench_reports(url, a.days)
+        print(json.dumps(res["reports"]), flush=True)
+        res["year"] = bench_year(pg, a.year_raw_machines)
+        print(json.dumps(res["year"]), flush=True)
+    res["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
