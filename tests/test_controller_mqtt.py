@@ -98,7 +98,7 @@ def test_lube_events_reach_the_broker_with_inputs_and_sequence(rig):
     assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
     last = events[-1]
     assert (last["level"], last["pri_s"], last["oil_ml"]) == (4, 24.0, pytest.approx(43.2))
-    assert last["dry_friction_n"] == pytest.approx(556.24, abs=0.01)
+    assert last["dry_friction_n"] == pytest.approx(556.24, abs=0.05)  # sent to 0.1 N
     state = [m.json() for m in sub.on("/state")]
     assert state and state[-1]["online"] is True and state[-1]["mode"] == "smart"
 

@@ -86,7 +86,10 @@ def test_discovery_messages_are_what_home_assistant_documents(tmp_path: Path) ->
     try:
         link.publish_state({"mode": "smart", "effective_mode": "smart", "alarms": ["low_level"],
                             "oil_today_ml": 136.8, "reservoir_ml": 3120.5, "refill_days": 12.4,
-                            "models": {}})
+                            "models": {}, "shadow": {
+                                "cycles": 6, "pumped_ml": 108.0, "smart_ml": 64.8,
+                                "saving_pct": 40.0, "undecided": 1,
+                                "undecided_reasons": {"untrusted_input": 1}, "periods": {}}})
         signals = {name: 1.5 for name in ("z_current", "x_current", "spindle_current")}
         signals.update({n: 31.2 for n in ("temp_ta", "temp_tb", "temp_tc", "temp_td",
                                           "ambient_temp")})
@@ -156,7 +159,11 @@ def test_discovery_messages_are_what_home_assistant_documents(tmp_path: Path) ->
             assert isinstance(doc["expire_after"], int) and doc["expire_after"] >= 30
     assert len(unique_ids) == len(configs) and len(devices) == 1
     # the main values of the box, as the issue lists them
-    for wanted in [("sensor", "z_current"), ("sensor", "x_current"), ("sensor", "im_a"),
+    shadow = next(m.json() for m in configs if m.topic.endswith("/shadow_saving/config"))
+    assert _render(shadow["value_template"], payload_of[state_topic]) == "40.0"
+    # before a shadow cycle the state has no shadow: Home Assistant reads "None" as unknown
+    assert _render(shadow["value_template"], b'{"status": "online"}') == "None"
+    for wanted in [("sensor", "shadow_saving"), ("sensor", "z_current"), ("sensor", "x_current"), ("sensor", "im_a"),
                    ("sensor", "temperature_temp_ta"), ("sensor", "ambient_temperature"),
                    ("sensor", "oil_today"), ("sensor", "reservoir"), ("sensor", "level"),
                    ("sensor", "pri_s"), ("sensor", "mode"), ("binary_sensor", "pump"),

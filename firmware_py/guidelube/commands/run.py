@@ -49,6 +49,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     _db_args(s)
     s.add_argument("--cycles", type=int, default=5, metavar="N", help="last N cycles")
     s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--shadow-report", metavar="FILE.md", default=None,
+                   help="write the shadow-mode switch-over report (days, cycles, oil pumped "
+                   "against what smart would have pumped, level mix by job, undecided "
+                   "cycles, alarms) to FILE.md, with its cumulative-oil chart as FILE.svg")
     s.set_defaults(func=status_handler)
 
     e = sub.add_parser("export", help="export recorded data")
@@ -393,62 +397,149 @@ def status_handler(args: argparse.Namespace) -> int:
     from guidelube.state.store import reading
 
     low_ml = None
+    path = _db_path(args)
+    machine = str(path)
     if args.config:
         from guidelube.config import load_config
 
-        low_ml = load_config(args.config).pump.reservoir_low_ml
-    path = _db_path(args)
+        cfg = load_config(args.config)
+        low_ml, machine = cfg.pump.reservoir_low_ml, cfg.machine.machine_id
     store = open_readonly(path)
+    now = time.time()
     try:
         with reading(path):  # a corrupt page found by a query: one line naming the file
             state = store.load_cycle_state() or {}
             stored_mode = store.meta("mode")
+            stored_cycle = state.get("cycle")
+            cycle: dict[str, Any] = stored_cycle if isinstance(stored_cycle, dict) else {}
             doc: dict[str, Any] = {
                 "mode": state.get("mode") or stored_mode,
-                "phase": (state.get("cycle") or {}).get("phase"),
+                "phase": cycle.get("phase"),
                 # as of the last save: durations are stored as time left, not deadlines
-                "remaining_s": (state.get("cycle") or {}).get("remaining_s"),
+                "remaining_s": cycle.get("remaining_s"),
                 "counters": store.counters(),
                 "reservoir": store.reservoir(),
-                "refill": reservoir_forecast(store, time.time(), low_ml),
+                "refill": reservoir_forecast(store, now, low_ml),
                 "active_alarms": store.active_alarms(),
                 "models": store.models(),
                 "last_cycles": store.cycles(limit=max(0, args.cycles)),
+                "shadow": store.shadow(now, recent=max(0, args.cycles)),
             }
+            if args.shadow_report:
+                from guidelube.commands.shadow_report import write_report
+
+                written = write_report(store, Path(args.shadow_report), now, machine)
     finally:
         store.close()
+    doc = _finite(doc)  # JSON has no inf/NaN (a reservoir of capacity inf is storable)
+    if args.shadow_report:
+        print(f"shadow report written to {', '.join(str(p) for p in written)}",
+              file=sys.stderr)
     if args.json:
-        print(json.dumps(doc, indent=2, default=str))
+        print(json.dumps(doc, indent=2, default=str, allow_nan=False))
         return 0
+    for line in status_lines(doc):
+        print(line)
+    return 0
+
+
+def _finite(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None (shown as unknown)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _ml(v: Any, digits: int = 1) -> str:
+    return f"{v:.{digits}f} ml" if isinstance(v, int | float) else "unknown"
+
+
+def shadow_line(sh: dict[str, Any]) -> str:
+    """`shadow: N cycles, pumped X ml, smart would have pumped Y ml (Z % less)`."""
+    pct = sh.get("saving_pct")
+    less = ("" if pct is None else
+            f" ({pct:.1f} % less)" if pct >= 0 else f" ({-pct:.1f} % more)")
+    return (f"shadow: {sh.get('cycles', 0)} cycles, pumped {_ml(sh.get('pumped_ml'))}, "
+            f"smart would have pumped {_ml(sh.get('smart_ml'))}{less}")
+
+
+def status_lines(doc: dict[str, Any]) -> list[str]:
+    """The text status, from the same document `--json` prints (so the two agree)."""
+    out = []
     total = doc["counters"].get("total", {}).get("all", {"oil_ml": 0, "cycles": 0})
-    print(f"mode: {doc['mode'] or 'unknown'}   phase: {doc['phase'] or 'unknown'}")
-    print(f"oil: {total['oil_ml']:.1f} ml in {total['cycles']} cycles   reservoir: "
-          f"{doc['reservoir']['remaining_ml']:.0f} of {doc['reservoir']['capacity_ml']:.0f} ml")
-    refill = doc["refill"]
-    if refill["refill_days"] is None:
-        print("refill: no daily use recorded yet")
-    else:
-        print(f"refill: {refill['refill_days']:.1f} days to the low level "
-              f"({refill['reservoir_low_ml']:.0f} ml) at {refill['daily_use_ml']:.1f} ml/day")
+    res = doc["reservoir"]
+    out.append(f"mode: {doc['mode'] or 'unknown'}   phase: {doc['phase'] or 'unknown'}")
+    remaining = (f"{res['remaining_ml']:.0f}" if res.get("remaining_ml") is not None
+                 else "unknown")
+    capacity = (f"{res['capacity_ml']:.0f}" if res.get("capacity_ml") is not None
+                else "unknown")
+    out.append(f"oil: {_ml(total.get('oil_ml'))} in {total.get('cycles', 0)} cycles   "
+               f"reservoir: {remaining} of {capacity} ml")
+    out.append(refill_line(doc["refill"]))
     for scope in ("mode", "level", "day"):
         for key, v in sorted(doc["counters"].get(scope, {}).items()):
-            print(f"  {scope} {key}: {v['oil_ml']:.1f} ml, {v['cycles']} cycles")
+            out.append(f"  {scope} {key}: {_ml(v.get('oil_ml'))}, {v.get('cycles')} cycles")
+    sh = doc.get("shadow") or {}
+    if sh.get("cycles") or sh.get("undecided") or doc["mode"] == "shadow":
+        out.append(shadow_line(sh))
+        per = sh.get("periods") or {}
+        out.append("  " + "; ".join(
+            f"{label}: {p['cycles']} cycles, {_ml(p['pumped_ml'])} / {_ml(p['smart_ml'])}"
+            for key, label in (("today", "today"), ("this_week", "this week"),
+                               ("last_7_days", "last 7 days"))
+            if (p := per.get(key)) is not None))
+        if sh.get("levels"):
+            out.append("  would-be levels: " + ", ".join(
+                f"{lvl}: {v['cycles']}" for lvl, v in sh["levels"].items()))
+        if sh.get("undecided"):
+            why = ", ".join(f"{k.replace('_', ' ')} {n}"
+                            for k, n in sh.get("undecided_reasons", {}).items() if n)
+            out.append(f"  undecided (smart would have used the timer): {sh['undecided']} "
+                       f"cycles ({why})")
     if doc["active_alarms"]:
-        print("active alarms:")
+        out.append("active alarms:")
         for a in doc["active_alarms"]:
-            print(f"  {a['code']}: {a['message']} (since {_when(a['raised_at'])})")
+            out.append(f"  {a['code']}: {a['message']} (since {_when(a['raised_at'])})")
     else:
-        print("active alarms: none")
+        out.append("active alarms: none")
     for role, m in sorted(doc["models"].items()):
-        print(f"model {role}: {m['version'] or ''} {m['identity'][:16]} ({m['source']})")
+        out.append(f"model {role}: {m['version'] or ''} {m['identity'][:16]} ({m['source']})")
+    would = {c["cycle_no"]: c for c in sh.get("last_cycles") or []}
     if doc["last_cycles"]:
-        print("last cycles:")
+        out.append("last cycles:")
         for c in doc["last_cycles"]:
             lvl = c["level"] if c["level"] is not None else "-"
-            oil = f"{c['oil_ml']:.1f} ml" if c["oil_ml"] is not None else "running"
-            print(f"  #{c['cycle_no']} {_when(c['started_at'])} {c['mode']} level {lvl} "
-                  f"PRI {c['pri_s']:g} s {oil} {c['status']}")
-    return 0
+            oil = _ml(c["oil_ml"]) if c["oil_ml"] is not None else "running"
+            pri = f"{c['pri_s']:g}" if c.get("pri_s") is not None else "-"
+            line = (f"  #{c['cycle_no']} {_when(c['started_at'])} {c['mode']} level {lvl} "
+                    f"PRI {pri} s {oil} {c['status']}")
+            w = would.get(c["cycle_no"])
+            if w is not None and w["smart_level"] is not None:
+                line += (f"; smart would have: level {w['smart_level']} PRI "
+                         f"{w['smart_pri_s']:g} s {_ml(w['smart_oil_ml'])}")
+            elif w is not None:
+                line += f"; smart undecided ({w['undecided'].replace('_', ' ')})"
+            out.append(line)
+    return out
+
+
+def refill_line(refill: dict[str, Any]) -> str:
+    """The refill forecast in words: every combination the forecast can hold (at or below
+    the low level before a day of use is recorded included)."""
+    days, daily, low = (refill.get("refill_days"), refill.get("daily_use_ml"),
+                        refill.get("reservoir_low_ml"))
+    use = f" at {daily:.1f} ml/day" if daily is not None else ""
+    low_text = f" ({low:.0f} ml)" if low is not None else ""
+    if days is None:
+        return ("refill: no daily use recorded yet" if daily is None else
+                f"refill: unknown{use}")
+    if days <= 0:
+        return f"refill: now: the estimate is at or below the low level{low_text}{use}"
+    return f"refill: {days:.1f} days to the low level{low_text}{use}"
 
 
 def _when(epoch: float | None) -> str:

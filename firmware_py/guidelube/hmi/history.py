@@ -76,6 +76,20 @@ class HistoryReader:
                           " AND oil_ml IS NOT NULL ORDER BY ended_at", (since,))
         return [(float(r["ended_at"]), float(r["oil_ml"])) for r in rows]
 
+    def shadow(self, now: float) -> dict[str, Any]:
+        """The shadow ledger (guidelube.state.shadow), as `guidelube status` gives it."""
+        from guidelube.state.shadow import shadow_ledger
+
+        with self._lock:
+            return shadow_ledger(self._c(), now, recent=20)
+
+    def shadow_curve(self) -> list[tuple[float, float, float]]:
+        """Cumulative pumped and would-have oil of the shadow cycles, for the chart."""
+        from guidelube.state.shadow import shadow_curve
+
+        with self._lock:
+            return shadow_curve(self._c())
+
 
 def oil_summary(counters: dict[str, dict[str, dict[str, float]]], today: str,
                 ordinary_oil_ml: float) -> list[dict[str, Any]]:

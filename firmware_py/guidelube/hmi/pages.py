@@ -124,6 +124,7 @@ def now_fragment(snap: Mapping[str, Any] | None, alarms: list[dict[str, Any]]) -
         f"<dt>pause</dt><dd>{num(d.get('pause_s'), 0, 's')}</dd>"
         + (f"<dt>margin</dt><dd>{e(margin)}</dd>" if margin is not None else "")
         + f"<dt>decided in</dt><dd>{e(d.get('mode', '-'))} mode</dd></dl>"
+        + _shadow_now(snap, d)
     )
     reasons = list(snap.get("reasons") or [])
     if snap.get("fallback_reason"):
@@ -177,6 +178,21 @@ def now_fragment(snap: Mapping[str, Any] | None, alarms: list[dict[str, Any]]) -
         f'{e(snap.get("ticks"))} at {e(clock(snap.get("time")))}</p>'
         "</section></div>"
     )
+
+
+def _shadow_now(snap: Mapping[str, Any], d: Mapping[str, Any]) -> str:
+    """In shadow mode, what smart would have chosen beside what the timer does."""
+    if snap.get("mode") != "shadow" or not d:
+        return ""
+    sh = snap.get("shadow")
+    if isinstance(sh, Mapping) and sh.get("pri_s") is not None:
+        text = (f"shadow: smart would have chosen level {sh.get('level', '-')}, PRI "
+                f"{num(sh.get('pri_s'), 1, 's')} ({num(sh.get('oil_ml'), 1, 'ml')} a cycle); "
+                f"the timer pumps PRI {num(d.get('pri_s'), 1, 's')}")
+    else:
+        text = ("shadow: smart could not decide this cycle (the reasons below); the timer "
+                f"pumps PRI {num(d.get('pri_s'), 1, 's')}")
+    return f"<p class=shadow id=shadow-now>{e(text)}</p>"
 
 
 def live(url: str, every_ms: int, inner: str) -> str:
@@ -277,13 +293,116 @@ def chart_svg(trace: list[tuple[float, float | None, bool]],
     return "".join(parts) + legend
 
 
+SHADOW_PERIODS = (("today", "today"), ("this_week", "this week (since Monday)"),
+                  ("last_7_days", "last 7 days"), ("total", "total"))
+
+
+def shadow_summary(sh: Mapping[str, Any]) -> str:
+    """The shadow line of `guidelube status`, word for word."""
+    pct = sh.get("saving_pct")
+    less = ("" if not isinstance(pct, int | float) else
+            f" ({pct:.1f} % less)" if pct >= 0 else f" ({-pct:.1f} % more)")
+    return (f"shadow: {sh.get('cycles', 0)} cycles, pumped {num(sh.get('pumped_ml'), 1, 'ml')}"
+            f", smart would have pumped {num(sh.get('smart_ml'), 1, 'ml')}{less}")
+
+
+def _shadow_rows(sh: Mapping[str, Any] | None) -> str:
+    """The oil table's shadow rows: what smart would have pumped (the oil column) against
+    what the timer pumped in those cycles (the maker's timer column)."""
+    if not sh or not (sh.get("cycles") or sh.get("undecided")):
+        return ""
+    periods = sh.get("periods") or {}
+    out = []
+    for key, label in SHADOW_PERIODS:
+        p = periods.get(key)
+        if not p:
+            continue
+        out.append(
+            f'<tr class=shadow id="shadow-{e(key)}"><td>shadow, smart would have: {e(label)}'
+            f"</td><td class=num>{e(p['cycles'])}</td>"
+            f"<td class=num>{num(p['smart_ml'], 1, 'ml')}</td>"
+            f"<td class=num>{num(p['pumped_ml'], 1, 'ml')}</td>"
+            f"<td class=num>{num(p['saving_pct'], 1, '%')}</td></tr>")
+    for lvl, v in (sh.get("levels") or {}).items():
+        out.append(
+            f"<tr class=shadow><td>shadow, would-be level {e(lvl)}</td>"
+            f"<td class=num>{e(v['cycles'])}</td><td class=num>{num(v['smart_ml'], 1, 'ml')}"
+            f"</td><td class=num>{num(v['pumped_ml'], 1, 'ml')}</td>"
+            f"<td class=num>{num(v['saving_pct'], 1, '%')}</td></tr>")
+    if sh.get("undecided"):
+        why = ", ".join(f"{k.replace('_', ' ')} {n}"
+                        for k, n in (sh.get("undecided_reasons") or {}).items() if n)
+        out.append(
+            f"<tr class=shadow id=shadow-undecided><td>shadow, smart undecided ({e(why)})</td>"
+            f"<td class=num>{e(sh['undecided'])}</td><td class=num>-</td>"
+            f"<td class=num>{num(sh.get('undecided_pumped_ml'), 1, 'ml')}</td>"
+            "<td class=num>-</td></tr>")
+    return "".join(out)
+
+
+MAX_CURVE_POINTS = 600
+
+
+def shadow_chart_svg(curve: list[tuple[float, float, float]], *, width: int = 900,
+                     height: int = 260, standalone: bool = False) -> str:
+    """Cumulative oil of the shadow cycles: pumped on the timer (solid) against what smart
+    would have pumped (dashed), over the same cycles and the same time axis."""
+    if not curve:
+        return "<p class=muted>No shadow cycles yet.</p>"
+    # attributes quoted: the shadow report writes this as an .svg file (XML)
+    left, right, top, bottom = 60, 20, 20, 34
+    w, h = width - left - right, height - top - bottom
+    t0, t1 = curve[0][0], curve[-1][0]
+    span = max(t1 - t0, 1e-9)
+    top_ml = max(max(p for _, p, _ in curve), max(s for _, _, s in curve), 1.0) * 1.1
+
+    def x(t: float) -> float:
+        return left + (t - t0) / span * w
+
+    def y(ml: float) -> float:
+        return top + h - ml / top_ml * h
+
+    # at most ~MAX_CURVE_POINTS a line (a long trial has thousands of cycles), the last kept
+    step = max(1, len(curve) // MAX_CURVE_POINTS)
+    shown = curve[::step] + ([curve[-1]] if (len(curve) - 1) % step else [])
+    pumped = [(x(t0), y(0.0))] + [(x(t), y(p)) for t, p, _ in shown]
+    smart = [(x(t0), y(0.0))] + [(x(t), y(s)) for t, _, s in shown]
+    # the page scales it to its card; a file (the shadow report) gets a fixed size
+    size = (f'width="{width}" height="{height}" font-family="sans-serif" font-size="12"'
+            if standalone else 'width="100%"')
+    parts = [f'<svg id="shadow-chart" viewBox="0 0 {width} {height}" {size} role="img" '
+             'aria-label="cumulative oil, pumped against what smart would have pumped" '
+             'xmlns="http://www.w3.org/2000/svg">',
+             f'<rect x="{left}" y="{top}" width="{w}" height="{h}" fill="#fff" '
+             'stroke="#d0d4da"/>',
+             f'<polyline class="pumped" fill="none" stroke="#b26a00" stroke-width="2" '
+             f'points="{_points(pumped)}"/>',
+             f'<polyline class="would-have" fill="none" stroke="#1b7f3b" stroke-width="2" '
+             f'stroke-dasharray="6 4" points="{_points(smart)}"/>']
+    for k in range(5):
+        ml = top_ml / 1.1 * k / 4
+        parts.append(f'<text x="{left - 6}" y="{y(ml) + 4:.1f}" text-anchor="end">'
+                     f'{ml:.0f}</text>')
+        t = t0 + span * k / 4
+        parts.append(f'<text x="{x(t):.1f}" y="{height - 12}" text-anchor="middle">'
+                     f'{e(time.strftime("%m-%d %H:%M", time.localtime(t)))}</text>')
+    parts.append(f'<text x="{left}" y="{top - 6}">cumulative oil, ml: pumped '
+                 f'{curve[-1][1]:.1f} (solid), smart would have {curve[-1][2]:.1f} (dashed)'
+                 '</text>')
+    parts.append("</svg>")
+    return "".join(parts)
+
+
 def history_body(oil_rows: list[dict[str, Any]], cycles: list[dict[str, Any]],
-                 chart: str, reservoir: Mapping[str, Any]) -> str:
+                 chart: str, reservoir: Mapping[str, Any],
+                 shadow: Mapping[str, Any] | None = None, shadow_chart: str = "") -> str:
     oil = "".join(
         f"<tr><td>{e(r['what'])}</td><td class=num>{e(r['cycles'])}</td>"
         f"<td class=num>{num(r['oil_ml'], 1, 'ml')}</td>"
         f"<td class=num>{num(r['timer_ml'], 1, 'ml')}</td>"
         f"<td class=num>{num(r['saving_pct'], 1, '%')}</td></tr>" for r in oil_rows)
+    oil += _shadow_rows(shadow)
+    would = {c.get("cycle_no"): c for c in (shadow or {}).get("last_cycles") or []}
     rows = []
     for c in cycles:
         inputs = c.get("inputs") or {}
@@ -295,7 +414,7 @@ def history_body(oil_rows: list[dict[str, Any]], cycles: list[dict[str, Any]],
             f"<tr><td class=num>{e(c.get('cycle_no'))}</td><td>{e(clock(c.get('started_at')))}"
             f"</td><td>{e(c.get('run_mode'))} / {e(c.get('mode'))}</td>"
             f"<td class=num>{e(c.get('level') if c.get('level') is not None else '-')}</td>"
-            f"<td class=num>{num(c.get('pri_s'), 1, 's')}</td>"
+            f"<td class=num>{num(c.get('pri_s'), 1, 's')}{_would(c, would)}</td>"
             f"<td class=num>{num(c.get('on_s'), 1, 's')}</td>"
             f"<td class=num>{num(c.get('oil_ml'), 1, 'ml')}</td><td>{e(c.get('status'))}</td>"
             f"<td>{e(cond_text)}<br><span class=muted>IM {num(inputs.get('im_z_a'), 3, 'A')},"
@@ -304,9 +423,14 @@ def history_body(oil_rows: list[dict[str, Any]], cycles: list[dict[str, Any]],
     res = (f"<p>Reservoir: {num(reservoir.get('remaining_ml'), 0, 'ml')} of "
            f"{num(reservoir.get('capacity_ml'), 0, 'ml')} left "
            f"(refilled {e(clock(reservoir.get('refilled_at')))})</p>") if reservoir else ""
+    shadow_card = ""
+    if shadow and (shadow.get("cycles") or shadow.get("undecided")):
+        shadow_card = ('<section class="card wide" id=shadow><h2>Shadow mode: what smart '
+                       f'would have pumped</h2><p id=shadow-summary>{e(shadow_summary(shadow))}'
+                       f"</p>{shadow_chart}</section>")
     return (
         '<div class=grid><section class="card wide"><h2>Current, pump and oil</h2>'
-        f"{chart}</section>"
+        f"{chart}</section>{shadow_card}"
         '<section class="card wide"><h2>Oil against the maker\'s timer</h2>'
         "<div class=scroll><table id=oil><tr><th></th><th class=num>cycles</th>"
         "<th class=num>oil</th><th class=num>maker's timer</th><th class=num>saving</th></tr>"
@@ -317,6 +441,17 @@ def history_body(oil_rows: list[dict[str, Any]], cycles: list[dict[str, Any]],
         "<th class=num>oil</th><th>status</th><th>inputs</th><th>reasons</th></tr>"
         + "".join(rows) + "</table></div></section></div>"
     )
+
+
+def _would(c: Mapping[str, Any], would: Mapping[Any, Mapping[str, Any]]) -> str:
+    """Under a shadow cycle's PRI: the level and PRI smart would have chosen."""
+    w = would.get(c.get("cycle_no"))
+    if w is None:
+        return ""
+    if w.get("smart_pri_s") is None:
+        return "<br><span class=muted>smart: undecided</span>"
+    return (f"<br><span class=muted>smart: level {e(w.get('smart_level'))}, "
+            f"{num(w.get('smart_pri_s'), 1, 's')}</span>")
 
 
 # -- Actions, Commissioning --------------------------------------------------------------

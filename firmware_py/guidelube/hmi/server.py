@@ -351,13 +351,15 @@ class _Exchange:
             counters = ctx.history.counters()
             reservoir = ctx.history.reservoir()
             oil = ctx.history.oil_since(trace[0][0]) if trace else []
+            shadow, curve = ctx.history.shadow(now), ctx.history.shadow_curve()
         except Exception as exc:
             log.debug("history not read: %s", exc)
-            cycles, counters, reservoir, oil = [], {}, {}, []
+            cycles, counters, reservoir, oil, shadow, curve = [], {}, {}, [], None, []
         from guidelube.state import local_day
 
         rows = oil_summary(counters, local_day(now), ctx.ordinary_oil_ml)
-        body = pages.history_body(rows, cycles, pages.chart_svg(trace, oil), reservoir)
+        body = pages.history_body(rows, cycles, pages.chart_svg(trace, oil), reservoir,
+                                  shadow, pages.shadow_chart_svg(curve))
         self._page("History", "/history", body, self._session())
 
     # -- POST ---------------------------------------------------------------------------

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from guidelube.core.resolution import round_lube_event
 from guidelube.errors import InputError
 
 EventKind = Literal["lube", "alarm", "telemetry", "rollout"]
@@ -159,6 +160,8 @@ def enqueue(
     time_s = _finite_time(payload)
     stream = stream_of(kind)
     body: dict[str, Any] = _finite_values(dict(payload))
+    if kind == "lube":  # the resolution the schema declares, not float32 noise
+        body = round_lube_event(body)
     body["machine"] = name
     event_id = body.get("event_id")
     if not isinstance(event_id, str) or not event_id:

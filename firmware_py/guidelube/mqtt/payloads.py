@@ -80,6 +80,31 @@ class StatePayload(_Out):
         description="days until the reservoir reaches its low level at the recent daily "
         "use, 0.1 (null: no use recorded yet)",
     )
+    shadow: ShadowSummary | None = Field(
+        None, description="shadow mode: what the timer pumped against what smart mode would "
+        "have pumped (present once a shadow cycle is recorded)")
+
+
+class ShadowFigures(_Out):
+    """Shadow cycles (pumped on the timer with smart's decision recorded) of one period."""
+
+    cycles: int = Field(ge=0)
+    pumped_ml: NonNeg = Field(description="oil the timer pumped in them, ml, 0.1")
+    smart_ml: NonNeg = Field(description="oil smart mode would have pumped, ml, 0.1")
+    saving_pct: Finite | None = Field(
+        None, description="100 x (1 - smart_ml / pumped_ml), % (null: nothing pumped)")
+
+
+class ShadowSummary(ShadowFigures):
+    """The shadow ledger in the retained state (guidelube status's `shadow`, trimmed)."""
+
+    undecided: int = Field(0, ge=0, description="shadow cycles smart could not decide (it "
+                           "would have used the timer)")
+    undecided_reasons: dict[str, int] = Field(
+        default_factory=dict,
+        description="untrusted_input, extrapolated, no_model, other -> cycles")
+    periods: dict[str, ShadowFigures] = Field(
+        default_factory=dict, description="today, this_week, last_7_days, total")
 
 
 class Conditions(_Out):
@@ -117,29 +142,45 @@ class TelemetryPayload(_Event):
 
 
 
+class ShadowDecision(_Out):
+    """What smart mode would have done in a shadow cycle (the timer pumped it)."""
+
+    level: int | None = Field(None, ge=1, le=5, description="would-be lubrication level")
+    pri_s: NonNeg | None = Field(None, description="would-be PRI (pump ON time), s, 0.01")
+    oil_ml: NonNeg | None = Field(None, description="would-be oil of the cycle, ml, 0.01")
+    base_pri_s: NonNeg | None = Field(None, description="base PRI of the level, s, 0.01")
+    ratio: NonNeg | None = Field(None, description="R = IM / I_dry, 0.0001")
+    pause_s: NonNeg | None = Field(None, description="pause after the cycle, s, 0.1")
+    mode: Literal["smart"] | None = None
+    unmargined_level: int | None = Field(None, ge=1, le=5)
+    friction_margin_n: NonNeg | None = Field(None, description="N, 0.1")
+    margin_raised: bool | None = None
+
+
 class LubeEvent(_Event):
-    """One pump cycle, with the inputs and the reasons of its decision."""
+    """One pump cycle, with the inputs and the reasons of its decision. Every number is
+    rounded to its resolution (the last figure in each description)."""
 
     mode: Literal["smart", "ordinary", "shadow"]
     level: int | None = Field(ge=1, le=5)
     # null only for a cycle aborted before its decision was taken
-    pri_s: NonNeg | None
-    oil_ml: NonNeg
-    base_pri_s: NonNeg | None = None
-    ratio: NonNeg | None = None
-    on_s: NonNeg | None = None
+    pri_s: NonNeg | None = Field(description="PRI (pump ON time) decided, s, 0.01")
+    oil_ml: NonNeg = Field(description="oil pumped (confirmed ON time), ml, 0.01")
+    base_pri_s: NonNeg | None = Field(None, description="base PRI of the level, s, 0.01")
+    ratio: NonNeg | None = Field(None, description="R = IM / I_dry, 0.0001")
+    on_s: NonNeg | None = Field(None, description="confirmed ON time, s, 0.01")
     cycle_no: int | None = None
-    speed_rpm: NonNeg | None = None
-    doc_mm: NonNeg | None = None
-    feed_mm_rev: NonNeg | None = None
-    im_a: NonNeg | None = None
-    dry_current_a: NonNeg | None = None
-    dry_friction_n: Finite | None = None
+    speed_rpm: NonNeg | None = Field(None, description="spindle speed, rpm, 1")
+    doc_mm: NonNeg | None = Field(None, description="depth of cut, mm, 0.001")
+    feed_mm_rev: NonNeg | None = Field(None, description="feed, mm/rev, 0.001")
+    im_a: NonNeg | None = Field(None, description="IM used by the decision, A, 0.001")
+    dry_current_a: NonNeg | None = Field(None, description="predicted dry current, A, 0.001")
+    dry_friction_n: Finite | None = Field(None, description="predicted dry friction, N, 0.1")
     unmargined_level: int | None = Field(
         None, ge=1, le=5, description="the level of dry_friction_n alone, without the margin"
     )
     friction_margin_n: NonNeg | None = Field(
-        None, description="[control] friction_margin applied to dry_friction_n, N"
+        None, description="[control] friction_margin applied to dry_friction_n, N, 0.1"
     )
     margin_raised: bool | None = Field(
         None, description="true when the friction margin gave a higher level than dry_friction_n"
@@ -150,8 +191,9 @@ class LubeEvent(_Event):
     )
     models: dict[str, Any] = Field(default_factory=dict)
     reasons: list[str] = Field(default_factory=list)
-    # what smart mode would have done, in shadow mode
-    shadow: dict[str, Any] | None = None
+    shadow: ShadowDecision | None = Field(
+        None, description="shadow mode: what smart mode would have done in this cycle "
+        "(null: not in shadow mode, or smart could not decide: see reasons)")
     status: Literal["completed", "aborted"] | None = Field(
         None, description="completed, or aborted (a fault or a stop cut the pump phase)")
     run_mode: Literal["smart", "ordinary", "shadow"] | None = Field(

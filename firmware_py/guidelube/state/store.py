@@ -130,6 +130,13 @@ CREATE TABLE IF NOT EXISTS cuts (
     since_lube_s REAL
 );
 CREATE INDEX IF NOT EXISTS cuts_time ON cuts (started_at);
+-- every query of the controller's start-up, status, export and the web page goes through
+-- an index (tests/test_state_indexes.py reads their plans): a year of records costs what a
+-- day does. Created at every start, so an older file gets them at its next start.
+CREATE INDEX IF NOT EXISTS cycles_started ON cycles (started_at);
+CREATE INDEX IF NOT EXISTS cycles_ended ON cycles (ended_at, started_at);
+CREATE INDEX IF NOT EXISTS cycles_open ON cycles (cycle_no) WHERE status = 'pumping';
+CREATE INDEX IF NOT EXISTS cycles_run_mode ON cycles (run_mode, started_at);
 """
 
 
@@ -179,6 +186,9 @@ class StateStore:
         self.start_problem: str | None = start_problem
         # what the MQTT link's outbox connects to: the file, or the shared in-memory db
         self.shared_path: str = str(self.path)
+        # end_cycle calls so far: the shadow summary is read again after each
+        self._cycles_ended = 0
+        self._shadow_cache: tuple[tuple[int, str], dict[str, Any] | None] | None = None
         try:
             if start_problem is not None:
                 # the file could not be used: the same schema in a shared in-memory
@@ -441,6 +451,7 @@ class StateStore:
         """
         if end.on_s < 0 or end.oil_ml < 0:
             raise ValueError(f"cycle {end.cycle_no}: negative on_s or oil_ml")
+        self._cycles_ended += 1
         with self.transaction() as c:
             cur = c.execute(
                 "UPDATE cycles SET ended_at = ?, status = ?, on_s = ?, oil_ml = ?"
@@ -524,10 +535,13 @@ class StateStore:
         return d
 
     def last_lube_end(self) -> float | None:
-        row = self.conn.execute(
-            "SELECT MAX(COALESCE(ended_at, started_at)) FROM cycles"
-        ).fetchone()
-        return float(row[0]) if row and row[0] is not None else None
+        """The newest end (or start, of a cycle not ended) on record: MAX(COALESCE(ended_at,
+        started_at)) as two index look-ups (cycles_ended) instead of a scan of every cycle."""
+        ended = self.conn.execute("SELECT MAX(ended_at) FROM cycles").fetchone()[0]
+        open_ = self.conn.execute(
+            "SELECT MAX(started_at) FROM cycles WHERE ended_at IS NULL").fetchone()[0]
+        values = [float(v) for v in (ended, open_) if v is not None]
+        return max(values) if values else None
 
     def counters(self) -> dict[str, dict[str, dict[str, float]]]:
         out: dict[str, dict[str, dict[str, float]]] = {}
@@ -538,6 +552,23 @@ class StateStore:
                 "cycles": r["cycles"],
             }
         return out
+
+    def shadow(self, now: float, recent: int = 5) -> dict[str, Any]:
+        """The shadow ledger (guidelube.state.shadow), from the cycle records."""
+        from guidelube.state.shadow import shadow_ledger
+
+        return shadow_ledger(self.conn, now, recent=recent)
+
+    def shadow_summary(self, now: float) -> dict[str, Any] | None:
+        """The ledger as the retained state carries it (None before a shadow cycle). Read
+        again only when a cycle ended or the local day changed since the last reading: the
+        state is checked every telemetry period, the ledger changes once a cycle."""
+        from guidelube.state.shadow import shadow_state
+
+        key = (self._cycles_ended, local_day(now))
+        if self._shadow_cache is None or self._shadow_cache[0] != key:
+            self._shadow_cache = (key, shadow_state(self.shadow(now, recent=0)))
+        return self._shadow_cache[1]
 
     @_deferrable(lambda self, *a, **k: 0)
     def prune(self, before: float) -> int:

@@ -1,0 +1,131 @@
+"""History that does not grow with time: every query that the controller's start-up, a few
+polls, `guidelube status` (text, --json, --shadow-report), `guidelube export cuts` and the
+web page's History make is caught as it runs (a trace on every SQLite connection they
+open), and its EXPLAIN QUERY PLAN shows no full scan of `cycles` or `cuts`. A scan that
+walks an index under a LIMIT (the last N cycles) stops after N rows and is allowed.
+
+The database is benchmarks/history_db.py's (the generator of the year-long benchmark file),
+two days of it: a query plan does not depend on the size of the tables."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sqlite3
+import sys
+from pathlib import Path
+
+import pytest
+from controller_support import ScriptedMachine, base_config
+from guidelube.clock import SimulatedClock
+from guidelube.controller.loop import Controller
+from guidelube.controller.models import ModelSet
+from guidelube.hmi.history import HistoryReader
+from guidelube.state import StateStore
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+from history_db import make_history_db  # noqa: E402
+
+FULL_SCAN = re.compile(r"\bSCAN (cycles|cuts)\b")
+BIG = ("cycles", "cuts")
+
+
+@pytest.fixture
+def traced(monkeypatch):
+    """Every statement run on any SQLite connection opened while the test runs."""
+    seen: list[str] = []
+    real = sqlite3.connect
+
+    def connect(*args, **kwargs):
+        conn = real(*args, **kwargs)
+        conn.set_trace_callback(seen.append)
+        return conn
+
+    monkeypatch.setattr(sqlite3, "connect", connect)
+    return seen
+
+
+def _plan_problems(db: Path, statements: list[str]) -> list[str]:
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    problems = []
+    checked = 0
+    for sql in dict.fromkeys(statements):
+        words = sql.strip().split(None, 1)
+        if not words or words[0].upper() not in ("SELECT", "DELETE", "UPDATE", "WITH"):
+            continue
+        if not any(re.search(rf"\b{t}\b", sql) for t in BIG):
+            continue
+        checked += 1
+        plan = [r[3] for r in conn.execute("EXPLAIN QUERY PLAN " + sql)]
+        for line in plan:
+            if FULL_SCAN.search(line) and not ("USING" in line and "LIMIT" in sql.upper()):
+                problems.append(f"{sql}\n    -> {line}")
+    conn.close()
+    assert checked >= 5, statements  # the trace did catch the queries
+    return problems
+
+
+@pytest.fixture
+def history(tmp_path):
+    db = tmp_path / "state.db"
+    make_history_db(db, days=2.0, shadow_days=1.0, end=1_800_000_000.0)
+    return db
+
+
+def test_start_up_and_polls_scan_no_cycles_or_cuts(history, tmp_path, traced):
+    cfg = base_config(tmp_path, state={"db_path": str(history)})
+    clock = SimulatedClock(1_800_000_100.0)
+    store = StateStore(history, machine="m1")
+    ctl = Controller(cfg, ScriptedMachine(clock), clock, store, ModelSet.load(cfg.models),
+                     mode="shadow")
+    ctl.start()
+    assert ctl.handle_command("job", {"speed_rpm": 1000, "doc_mm": 0.5,
+                                      "feed_mm_rev": 0.1})["ok"]
+    for _ in range(400):  # a cycle or two: decisions, cycle records, cuts, the state doc
+        ctl.step()
+        clock.advance(cfg.controller.poll_period_s)
+    ctl.close()
+    assert any("INSERT INTO cuts" in s for s in traced)
+    assert any("INSERT OR IGNORE INTO cycles" in s for s in traced)
+    assert _plan_problems(history, traced) == []
+
+
+def test_status_export_and_report_scan_no_cycles_or_cuts(history, tmp_path, traced):
+    from guidelube.cli import main
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+        assert main(["status", "--db", str(history)]) == 0
+        assert main(["status", "--db", str(history), "--json"]) == 0
+        assert main(["status", "--db", str(history), "--shadow-report",
+                     str(tmp_path / "r.md")]) == 0
+        assert main(["export", "cuts", "--db", str(history), "--since",
+                     str(1_800_000_000.0 - 3600), str(tmp_path / "cuts.csv")]) == 0
+    assert "shadow:" in out.getvalue()
+    assert _plan_problems(history, traced) == []
+
+
+def test_history_page_queries_scan_no_cycles_or_cuts(history, traced):
+    reader = HistoryReader(history)
+    end = 1_800_000_000.0
+    reader.cycles(20)
+    reader.counters()
+    reader.reservoir()
+    reader.active_alarms()
+    assert reader.oil_since(end - 3600)
+    assert reader.shadow(end)["cycles"] > 0
+    assert reader.shadow_curve()
+    reader.close()
+    assert _plan_problems(history, traced) == []
+
+
+def test_the_plan_check_catches_a_full_scan(history):
+    """The checks above can fail: a filter no index serves is caught, an indexed one not."""
+    scans = ["SELECT * FROM cycles WHERE oil_ml > 1", "SELECT COUNT(*) FROM cuts"]
+    problems = _plan_problems(history, scans + [
+        "SELECT * FROM cycles WHERE cycle_no = 3",
+        "SELECT * FROM cycles WHERE status = 'pumping' ORDER BY cycle_no DESC LIMIT 1",
+        "SELECT ended_at, oil_ml FROM cycles WHERE ended_at >= 0 ORDER BY ended_at",
+        "SELECT * FROM cuts WHERE started_at >= 0 ORDER BY started_at"])
+    assert [p.split("\n")[0] for p in problems] == scans
