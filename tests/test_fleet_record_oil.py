@@ -194,3 +194,42 @@ def test_oil_baseline_is_the_makers_timer_over_the_machine_time_not_54_ml_per_ev
     assert r["machine_h"] == 8.0 and r["baseline"] == "machine time"
     assert r["baseline_ml"] == pytest.approx(8 * 3600 / 330 * 54, abs=0.5)  # not 4 * 54
     assert r["saved_pct"] == pytest.approx(100 * (1 - 80 / r["baseline_ml"]), abs=0.1)
+
+
+def test_oil_reports_shadow_cycles_as_their_own_mode_with_the_would_be_saving(
+    tmp_path: Path, capsys: Any
+) -> None:
+    """A shadow cycle is pumped as ordinary (its `mode`), but it is reported as `shadow`,
+    with what smart would have pumped beside what the timer did, per machine per day."""
+    from guidelube_tools.fleet.oil import oil_report
+    from guidelube_tools.fleet.record import parse_message
+    from guidelube_tools.fleet.store import Batch
+
+    db = tmp_path / "events.db"
+    store = SqliteStore(str(db))
+    events = []
+    for i, would in enumerate([18.0, 25.2, None]):  # the last: smart could not decide
+        e = lube("m4", i + 1, DAY1 + i * 400.0, 54.0, "ordinary")
+        e.update(run_mode="shadow", shadow=None if would is None else
+                 {"level": 1, "pri_s": would / 1.8, "oil_ml": would})
+        events.append(e)
+    e = lube("m4", 4, DAY1 + DAY, 18.0)  # the next day in smart mode
+    e["run_mode"] = "smart"
+    events.append(e)
+    batch = Batch()
+    for e in events:  # as the recorder stores what it receives
+        row = parse_message("guidelube/v1/s1/m4/event/lube", json.dumps(e).encode(), e["time"])
+        batch.events.append(row)  # type: ignore[arg-type]
+    store.write(batch)
+    rows = oil_report(store, DAY1 - 1)
+    store.close()
+    day1, day2 = rows
+    assert day1["modes"] == {"shadow": 3}
+    assert (day1["shadow_cycles"], day1["shadow_pumped_ml"], day1["shadow_smart_ml"]) == \
+        (2, 108.0, 43.2)
+    assert day1["shadow_saving_pct"] == pytest.approx(60.0)
+    assert day2["modes"] == {"smart": 1} and day2["shadow_saving_pct"] is None
+    assert main(["fleet", "oil", "--db", str(db), "--since", "2026-11-30"]) == 0
+    text = capsys.readouterr().out
+    assert "shadow 3" in text
+    assert "m4 2026-12-01: 64.8 ml of 108.0 ml (60.0 % less) in 2 decided shadow cycles" in text

@@ -459,19 +459,28 @@ def run_oil(args: argparse.Namespace) -> int:
     except ImportError:
         raise MissingExtraError("fleet oil", "rich") from None
     table = Table(title="Oil per machine per day (UTC) against ordinary mode")
-    for col in ("machine", "day", "cycles", "oil ml", "ordinary ml", "saved ml", "saved %"):
-        table.add_column(col, justify="right" if col not in ("machine", "day") else "left")
+    for col in ("machine", "day", "modes", "oil ml", "ordinary ml", "saved ml", "saved %"):
+        table.add_column(col, justify="left" if col in ("machine", "day", "modes")
+                         else "right")
     for r in rows:
         table.add_row(
             r["machine"],
             r["day"],
-            str(r["cycles"]),
+            ", ".join(f"{k} {n}" for k, n in sorted(r["modes"].items())),
             f"{r['oil_ml']:.1f}",
             f"{r['baseline_ml']:.1f}",
             f"{r['saved_ml']:.1f}",
             f"{r['saved_pct']:.1f}",
         )
     Console().print(table)
+    # below the table, one line each: a table this wide wraps on an 80-column terminal
+    shadow = [r for r in rows if r["shadow_saving_pct"] is not None]
+    if shadow:
+        print("shadow mode (the timer pumped; what smart would have saved):")
+    for r in shadow:
+        print(f"  {r['machine']} {r['day']}: {r['shadow_saving_ml']:.1f} ml of "
+              f"{r['shadow_pumped_ml']:.1f} ml ({r['shadow_saving_pct']:.1f} % less) in "
+              f"{r['shadow_cycles']} decided shadow cycles")
     if args.plot:
         print(f"plot written to {args.plot}")
     return 0

@@ -9,10 +9,18 @@ would credit smart mode with nothing when it lubricates less often, and with a l
 idle machine's skipped cycles are not recorded. Events from a box that does not send
 `baseline_ml` fall back to one timer cycle each (`baseline` says which was used). Days are
 UTC dates of the event times, so that every recorder and every reader agree on them.
+
+Shadow cycles (a box in shadow mode: the timer pumped, smart's would-be decision rode along
+as the event's `shadow`) are recorded as their own mode, `shadow`, and a row with shadow
+cycles carries the would-be saving: what the timer pumped in its decided shadow cycles
+against what smart would have pumped in them, from those days' raw events (the decision is
+in the compact payload; a store with `payload = none` cannot say, and the figures are
+null). A machine whose shadow days show a steady saving is ready to switch to smart.
 """
 
 from __future__ import annotations
 
+import json
 import re
 from datetime import UTC, datetime
 from pathlib import Path
@@ -70,7 +78,54 @@ def oil_report(
             "saved_ml": round(saved, 3),
             "saved_pct": round(100.0 * saved / baseline, 1) if baseline else 0.0,
         })
+    _add_shadow(store, since, machine, rows)
     return rows
+
+
+def _add_shadow(store: PostgresStore | SqliteStore, since: float, machine: str | None,
+                rows: list[dict[str, Any]]) -> None:
+    """The would-be saving of each row with shadow cycles (see the module's docstring)."""
+    for r in rows:
+        r.update(shadow_cycles=0, shadow_pumped_ml=0.0, shadow_smart_ml=0.0,
+                 shadow_saving_ml=None, shadow_saving_pct=None)
+    wanted = {(r["machine"], r["day"]): r for r in rows if r["modes"].get("shadow")}
+    if not wanted:
+        return
+    first = min(datetime.fromisoformat(d).replace(tzinfo=UTC).timestamp()
+                for _, d in wanted)
+    for t, _site, m, _kind, _seq, _eid, mode, _lvl, oil, *_rest, payload in store.events(
+            max(since, first), None, machine, "lube"):
+        if mode != "shadow":
+            continue
+        r = wanted.get((m, datetime.fromtimestamp(float(t), UTC).date().isoformat()))
+        would = _payload(payload).get("shadow")
+        smart = would.get("oil_ml") if isinstance(would, dict) else None
+        if r is None or not _number(smart) or not _number(oil):
+            continue  # undecided (smart would have used the timer), or no payload kept
+        r["shadow_cycles"] += 1
+        r["shadow_pumped_ml"] += float(oil)
+        r["shadow_smart_ml"] += float(smart)
+    for r in wanted.values():
+        r["shadow_pumped_ml"] = round(r["shadow_pumped_ml"], 3)
+        r["shadow_smart_ml"] = round(r["shadow_smart_ml"], 3)
+        if r["shadow_pumped_ml"] > 0:
+            r["shadow_saving_ml"] = round(r["shadow_pumped_ml"] - r["shadow_smart_ml"], 3)
+            r["shadow_saving_pct"] = round(
+                100.0 * (1 - r["shadow_smart_ml"] / r["shadow_pumped_ml"]), 1)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and v >= 0
+
+
+def _payload(payload: Any) -> dict[str, Any]:
+    if isinstance(payload, dict):  # PostgreSQL's jsonb comes back parsed
+        return payload
+    try:
+        doc = json.loads(payload) if isinstance(payload, str | bytes) else {}
+    except ValueError:
+        return {}
+    return doc if isinstance(doc, dict) else {}
 
 
 def plot(rows: list[dict[str, Any]], path: str | Path) -> None:

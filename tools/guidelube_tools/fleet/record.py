@@ -97,9 +97,18 @@ def parse_message(topic: str, payload: bytes, received_at: float,
         return None
     return event_from_body(
         body, event_id=body["event_id"], site=parsed.site, machine=parsed.machine,
-        kind=parsed.name, seq=seq, time=t, mode=body.get("mode"), oil_ml=body.get("oil_ml"),
+        kind=parsed.name, seq=seq, time=t, mode=_mode(parsed.name, body),
+        oil_ml=body.get("oil_ml"),
         received_at=received_at, payload_mode=payload_mode,
     )
+
+
+def _mode(kind: str, body: dict[str, Any]) -> Any:
+    """A lube event's mode for the oil figures: a shadow cycle (the timer pumped while the box
+    recorded smart's decision: `run_mode` shadow) is its own mode, `shadow`."""
+    if kind == "lube" and body.get("run_mode") == "shadow":
+        return "shadow"
+    return body.get("mode")
 
 
 def _float(v: Any) -> float | None:
