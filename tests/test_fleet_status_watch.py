@@ -161,3 +161,29 @@ def test_watch_prints_live_events_one_line_each(
     assert re.fullmatch(
         r"2027-01-15 08:00:00 lathe-a #\d+ alarm pressure raised: no pressure in 15 s", alarm[0]
     )
+
+
+def test_status_table_at_80_columns_never_hides_a_model_version() -> None:
+    """The models column used to be cut to `current…` on an 80-column terminal, hiding the
+    versions it exists to show: each model line now stays whole, the others wrap."""
+    import io
+
+    from guidelube_tools.commands.fleet import status_table
+    from guidelube_tools.fleet.status import status_rows
+    from rich.console import Console
+
+    models = {"friction_z": {"version": 12, "status": "trial"},
+              "current_z": {"version": 7, "status": "active"},
+              "friction_x": {"model_id": "9f2c4e11aa0b77", "name": "friction-default",
+                             "status": "ok"}}
+    rows = status_rows({"plant-north/lathe-0001": {
+        "site": "plant-north", "machine": "lathe-0001", "online": True, "mode": "shadow",
+        "effective_mode": "ordinary", "models": models, "alarms": ["low_level", "relay_stuck"],
+        "oil_today_ml": 1234.5, "refill_days": 12.5}})
+    out = io.StringIO()
+    Console(file=out, width=80, color_system=None).print(status_table(rows))
+    text = out.getvalue()
+    assert max(len(line) for line in text.splitlines()) <= 80
+    assert "…" not in text
+    for line in ("current_z v7", "friction_x friction-default", "friction_z v12 (trial)"):
+        assert line in text, text

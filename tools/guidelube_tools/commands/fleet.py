@@ -197,17 +197,32 @@ def run_status(args: argparse.Namespace) -> int:
         return 0
     try:
         from rich.console import Console
-        from rich.table import Table
     except ImportError:
         raise MissingExtraError("fleet status", "rich") from None
+    Console().print(status_table(rows))
+    return 0
+
+
+def status_table(rows: list[dict[str, Any]]) -> Any:
+    """The fleet status as a rich Table. The models column holds one model a line and is
+    never narrower than its longest line: at 80 columns the other columns wrap, and a
+    model's version (what the column is for) is never cut to `current…`."""
+    from rich.table import Table
+
     table = Table(title=f"{len(rows)} machine(s)")
+    cells = []
+    for r in rows:
+        cells.append("\n".join(
+            f"{k} {v[2]}{' (trial)' if v[1] == 'trial' else ''}" for k, v in r["models"].items()
+        ) or "-")
+    widest = max((len(line) for c in cells for line in c.splitlines()), default=6)
     for col in ("site", "machine", "online", "mode", "models", "alarms", "oil today",
                 "refill in"):
-        table.add_column(col)
-    for r in rows:
-        models = ", ".join(
-            f"{k} {v[2]}{' (trial)' if v[1] == 'trial' else ''}" for k, v in r["models"].items()
-        )
+        if col == "models":
+            table.add_column(col, min_width=min(widest, 40), overflow="fold")
+        else:
+            table.add_column(col, overflow="fold")
+    for r, models in zip(rows, cells, strict=True):
         oil = r["oil_today_ml"]
         refill = r.get("refill_days")
         table.add_row(
@@ -220,13 +235,12 @@ def run_status(args: argparse.Namespace) -> int:
                 if r["effective_mode"] and r["effective_mode"] != r["mode"]
                 else ""
             ),
-            models or "-",
+            models,
             ", ".join(r["alarms"]) or "-",
             f"{oil:.1f} ml" if isinstance(oil, int | float) else "-",
             f"{refill:.1f} d" if isinstance(refill, int | float) else "-",
         )
-    Console().print(table)
-    return 0
+    return table
 
 
 def run_watch(args: argparse.Namespace) -> int:
