@@ -173,9 +173,11 @@ def test_install_sh_wheelhouse_installs_the_box_offline_and_it_runs_without_the_
     assert no_tools.returncode != 0
     train = subprocess.run([str(exe), "train", "--data", "x.csv"], capture_output=True, text=True,
                            env=env, timeout=60, cwd=tmp_path)
-    assert train.returncode != 0
+    assert train.returncode == 1, train.stderr  # what docs/install.md says
     assert train.stderr.strip().count("\n") == 0, train.stderr
     assert "guidelube-tools is not installed" in train.stderr
+    assert "-m pip install ./tools" in train.stderr and str(venv) in train.stderr  # how
+    assert "pip install guidelube-tools" not in train.stderr
     helptext = subprocess.run([str(exe), "--help"], capture_output=True, text=True, env=env,
                               timeout=60, cwd=tmp_path).stdout
     assert "train" in helptext and "not installed" in helptext
@@ -214,3 +216,21 @@ def test_every_constraint_pin_is_inside_the_edge_packages_declared_ranges():
         pinned = {canonicalize_name(k): v for k, v in pins.items()}
         assert name in pinned, f"{name} is not pinned in deploy/constraints.txt"
         assert spec.contains(pinned[name]), f"{name}=={pinned[name]} is outside {spec}"
+
+
+def test_tool_command_without_the_tools_exits_1_with_a_checkout_install_hint(
+        monkeypatch, capsys):
+    """The box install (no guidelube-tools): the exit code and the hint are what
+    docs/install.md says, and the hint is one a user can follow (no index has the tools)."""
+    import guidelube.cli as cli
+
+    monkeypatch.setattr(cli, "_tool_entry_points", lambda: [])
+    rc = cli.main(["train", "--data", "x.csv"])
+    err = capsys.readouterr().err.strip()
+    doc = " ".join((REPO / "docs/install.md").read_text().split())
+    assert rc == 1 and "`fleet`, `demo`) exits 1 with one line" in doc
+    assert err.count("\n") == 0
+    assert f"{sys.executable} -m pip install ./tools" in err
+    assert "pip install guidelube-tools" not in err and "pip install guidelube-tools" not in doc
+    shown = err.replace(sys.executable, "/opt/guidelube/venv/bin/python")
+    assert " ".join(shown.split()) in doc.replace("`", "")

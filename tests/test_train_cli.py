@@ -143,8 +143,10 @@ def test_missing_tools_extra_says_how_to_install_it(tmp_path: Path, capsys, monk
     rc = main(["train", "--data", "x.csv", "--inputs", INPUTS, "--target", "FKZ_N",
                "--output", str(tmp_path / "m.json")])
     err = capsys.readouterr().err
-    assert rc == 2
-    assert "needs the workstation tools (skfuzzy is missing): pip install guidelube-tools" in err
+    assert rc == 1  # docs/install.md
+    assert "needs the workstation tools (skfuzzy is missing): from a guidelube checkout" in err
+    assert f"{sys.executable} -m pip install ./tools" in err
+    assert "pip install guidelube-tools" not in err  # no index has it
 
 
 def test_same_seed_gives_a_byte_identical_file_and_another_seed_may_differ(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
 
 from guidelube import __version__  # noqa: E402
-from guidelube.errors import GuidelubeError  # noqa: E402
+from guidelube.errors import GuidelubeError, tools_install_hint  # noqa: E402
 
 # Each module defines register(subparsers) and sets `func` on its parsers.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -43,7 +43,6 @@ TOOL_COMMANDS: dict[str, str] = {
     "fleet": "fleet status, oil reports, model roll-out",
     "demo": "simulated lathe + controller, fast clock",
 }
-TOOLS_INSTALL_HINT = "pip install guidelube-tools (from a checkout: pip install ./tools)"
 
 
 def fatal(text: str) -> None:
@@ -80,9 +79,15 @@ def _tool_entry_points() -> list[metadata.EntryPoint]:
     return sorted(metadata.entry_points(group=TOOL_COMMAND_GROUP), key=lambda ep: ep.name)
 
 
+class MissingToolsError(GuidelubeError):
+    """A workstation command on an install without the tools: exit 1 (docs/install.md)."""
+
+    exit_code = 1
+
+
 def _missing_tool(name: str, why: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
-        raise GuidelubeError(f"'guidelube {name}' is a workstation tool: {why}")
+        raise MissingToolsError(f"'guidelube {name}' is a workstation tool: {why}")
     return run
 
 
@@ -149,10 +154,11 @@ def build_parser(*, with_tools: bool = True, modules: Sequence[str] = COMMAND_MO
                 _register_missing_tool(
                     sub, ep.name,
                     f"its module {ep.value} does not load ({type(exc).__name__}: {exc}); "
-                    f"reinstall: {TOOLS_INSTALL_HINT}")
+                    f"reinstall them {tools_install_hint()}")
     for name in TOOL_COMMANDS if with_tools else ():
         if name not in sub.choices and tool in (None, name):
-            _register_missing_tool(sub, name, f"guidelube-tools is not installed: {TOOLS_INSTALL_HINT}")
+            _register_missing_tool(
+                sub, name, f"guidelube-tools is not installed; install it {tools_install_hint()}")
     parser.guidelube_commands = list(sub.choices)  # type: ignore[attr-defined]
     return parser
 

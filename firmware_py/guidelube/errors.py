@@ -28,11 +28,23 @@ class DataFileError(InputRefused):
     """A CSV or other data file that cannot be read as asked."""
 
 
+def tools_install_hint() -> str:
+    """How to install the workstation tools: from a checkout, into this interpreter's
+    environment (guidelube-tools is not published on a package index)."""
+    import sys
+
+    return (f"from a guidelube checkout, in its root: {sys.executable} -m pip install ./tools "
+            "(guidelube-tools is not on a package index)")
+
+
 class MissingExtraError(GuidelubeError):
-    """A workstation command whose optional dependencies are not installed."""
+    """A workstation command whose optional dependencies are not installed. Exit code 1, as
+    for a tool command without the tools (docs/install.md): nothing the user typed is wrong."""
+
+    exit_code = 1
 
     def __init__(self, command: str, module: str) -> None:
         super().__init__(
             f"'guidelube {command}' needs the workstation tools ({module} is missing): "
-            "pip install guidelube-tools (from a checkout: pip install ./tools)"
+            f"{tools_install_hint()}"
         )
