@@ -260,3 +260,40 @@ def test_train_at_a_terminal_shows_rich_progress_and_writes_the_model(tmp_path: 
     assert b"guidelube:   " not in seen  # not the plain per-stage lines of a pipe
     assert stdout.decode().startswith(f"wrote {out}")
     assert load_fis(out).validation is not None
+
+
+def _quick_use_commands() -> list[list[str]]:
+    """The `guidelube train` examples of docs/trainer.md's "Quick use", as argv lists."""
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "trainer.md").read_text()
+    section = text.split("## Quick use", 1)[1].split("\n## ", 1)[0]
+    commands, current = [], ""
+    for line in section.splitlines():
+        if line.startswith("    "):
+            current += line.strip().rstrip("\\") + " "
+            if not line.rstrip().endswith("\\"):
+                commands.append(shlex.split(current))
+                current = ""
+    return [c for c in commands if c[:2] == ["guidelube", "train"]]
+
+
+@pytest.mark.timeout(300)
+def test_trainer_docs_first_example_works_from_a_clone(tmp_path: Path) -> None:
+    """docs/trainer.md's first example, run from the root of the checkout as written (only
+    its output and report go to a temporary folder): the data path must exist there."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[1]
+    first = _quick_use_commands()[0]
+    data = first[first.index("--data") + 1]
+    assert (repo / data).is_file(), f"{data}: not in a clone"
+    argv = list(first[1:])
+    argv[argv.index("--output") + 1] = str(tmp_path / "friction.json")
+    argv[argv.index("--report") + 1] = str(tmp_path / "report")
+    r = subprocess.run([sys.executable, "-m", "guidelube.cli", *argv], cwd=repo,
+                       capture_output=True, text=True, timeout=280)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "friction.json").stat().st_size > 1000
+    for cmd in _quick_use_commands():  # every example's data, not only the first
+        assert (repo / cmd[cmd.index("--data") + 1]).is_file()
