@@ -1,8 +1,19 @@
-"""The web page's footprint: resident memory and CPU of `guidelube run` with [hmi] (and a
-client on its pages) against the same controller without [hmi], in one run, side by side,
-each with its own simulator (the relay is each controller's alone).
+"""The web page's footprint and pace.
 
-    .venv/bin/python benchmarks/hmi_bench.py [--seconds 60]
+Footprint: resident memory and CPU of `guidelube run` with [hmi] (and a client on its
+pages) against the same controller without [hmi], in one run, side by side, each with its
+own simulator (the relay is each controller's alone).
+
+Pace (issue 29): 10 keep-alive clients on GET /api/state as fast as they can, first
+against the controller's page, then against the floor, in the same run: a standard-library
+ThreadingHTTPServer (HTTP/1.1 keep-alive, TCP_NODELAY) in its own process serving the same
+bytes (the page's /api/state body, fetched once). Requests/s, answers other than 200,
+latency percentiles, the controller's CPU over the load, and the poll timing during it
+(the `time` of every snapshot the clients saw: the loop's polls, as the page showed them).
+The clients are raw sockets in 2 processes (5 connections each), so the client's own
+interpreter is not the bottleneck.
+
+    .venv/bin/python benchmarks/hmi_bench.py [--seconds 60] [--load-seconds 20]
 
 The client logs in once, then every second fetches the Now page, its live fragment,
 /api/state and the History page (the SVG chart and the database reads): an operator's
@@ -13,6 +24,8 @@ tablet left open, a little busier than one. Memory: VmRSS and VmHWM from
 from __future__ import annotations
 
 import argparse
+import http.server
+import json
 import os
 import platform
 import re
@@ -111,6 +124,169 @@ class Client:
             self.cookie = exc.headers["Set-Cookie"].split(";")[0]
 
 
+REQUEST = b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+
+
+def client_main(port: int, connections: int, seconds: float) -> None:
+    """One load process: `connections` keep-alive sockets, one request in flight each,
+    selectors-driven; prints one JSON line of what it saw."""
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    state: dict[socket.socket, dict[str, object]] = {}
+    latencies: list[float] = []
+    statuses: dict[int, int] = {}
+    times: set[float] = set()
+    errors = 0
+    for _ in range(connections):
+        s = socket.create_connection(("127.0.0.1", port))
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.setblocking(False)
+        sel.register(s, selectors.EVENT_READ)
+        state[s] = {"buf": b"", "t0": time.perf_counter()}
+        s.send(REQUEST)
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        for key, _ in sel.select(0.5):
+            s = key.fileobj  # type: ignore[assignment]
+            st = state[s]
+            try:
+                data = s.recv(262144)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                data = b""
+            if not data:  # closed by the server: count it, connect again
+                errors += 1
+                sel.unregister(s)
+                s.close()
+                del state[s]
+                s = socket.create_connection(("127.0.0.1", port))
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                s.setblocking(False)
+                sel.register(s, selectors.EVENT_READ)
+                state[s] = {"buf": b"", "t0": time.perf_counter()}
+                s.send(REQUEST)
+                continue
+            buf = st["buf"] + data  # type: ignore[operator]
+            while True:
+                end_head = buf.find(b"\r\n\r\n")
+                if end_head < 0:
+                    break
+                head = buf[:end_head] + b"\r\n"
+                i = head.lower().find(b"content-length:")
+                length = int(head[i + 15:head.find(b"\r\n", i)]) if i >= 0 else 0
+                if len(buf) < end_head + 4 + length:
+                    break
+                body = buf[end_head + 4:end_head + 4 + length]
+                status = int(head[9:12])
+                statuses[status] = statuses.get(status, 0) + 1
+                now = time.perf_counter()
+                latencies.append(now - st["t0"])  # type: ignore[operator]
+                if status == 200:
+                    j = body.find(b'"time": ')
+                    if j >= 0:
+                        times.add(float(body[j + 8:body.find(b",", j)]))
+                buf = buf[end_head + 4 + length:]
+                st["t0"] = now
+                s.send(REQUEST)
+            st["buf"] = buf
+    for s in state:
+        s.close()
+    latencies.sort()
+    print(json.dumps({"statuses": statuses, "closed": errors, "n": len(latencies),
+                      "lat_ms": [x * 1000 for x in latencies[:: max(1, len(latencies) // 5000)]],
+                      "times": sorted(times)}))
+
+
+def floor_main(body_file: str, port_file: str) -> None:
+    """The floor: ThreadingHTTPServer, HTTP/1.1 keep-alive, TCP_NODELAY, the same bytes."""
+    body = Path(body_file).read_bytes()
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def setup(self) -> None:
+            super().setup()
+            self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+        def do_GET(self) -> None:  # noqa: N802 - stdlib name
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    class Server(http.server.ThreadingHTTPServer):
+        daemon_threads = True
+
+        def handle_error(self, request: object, client_address: object) -> None:
+            pass  # a client closing at the end of its run: not a result
+
+    server = Server(("127.0.0.1", 0), Handler)
+    Path(port_file).write_text(str(server.server_address[1]))
+    server.serve_forever()
+
+
+def load(port: int, seconds: float, pid: int | None) -> dict[str, object]:
+    """10 keep-alive clients (2 processes x 5) on /api/state for `seconds`."""
+    c0 = cpu_s(pid) if pid else 0.0
+    t0 = time.monotonic()
+    procs = [subprocess.Popen([sys.executable, __file__, "--client", str(port), "5",
+                               str(seconds)], stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [json.loads(p.communicate()[0]) for p in procs]
+    window = time.monotonic() - t0
+    cpu = (cpu_s(pid) - c0) / window * 100 if pid else None
+    statuses: dict[str, int] = {}
+    lat: list[float] = []
+    times: set[float] = set()
+    for o in outs:
+        for k, v in o["statuses"].items():
+            statuses[k] = statuses.get(k, 0) + v
+        lat += o["lat_ms"]
+        times.update(o["times"])
+    lat.sort()
+    n = sum(o["n"] for o in outs)
+    ts = sorted(times)
+    gaps = [b - a for a, b in zip(ts, ts[1:], strict=False)]
+    return {"rps": n / seconds, "n": n, "statuses": statuses,
+            "closed": sum(o["closed"] for o in outs),
+            "p50": lat[len(lat) // 2], "p99": lat[int(len(lat) * 0.99)], "max": lat[-1],
+            "cpu": cpu, "polls": len(ts), "max_gap": max(gaps) if gaps else None}
+
+
+def calm(port: int, seconds: float, pid: int) -> dict[str, object]:
+    """The poll timing without load: one keep-alive client asking 20 times a second."""
+    import http.client
+
+    c0, t0 = cpu_s(pid), time.monotonic()
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    times, lat, statuses = set(), [], {}
+    while time.monotonic() - t0 < seconds:
+        t1 = time.perf_counter()
+        conn.request("GET", "/api/state")
+        r = conn.getresponse()
+        body = r.read()
+        lat.append((time.perf_counter() - t1) * 1000)
+        statuses[str(r.status)] = statuses.get(str(r.status), 0) + 1
+        if r.status == 200:
+            times.add(json.loads(body)["time"])
+        time.sleep(0.05)
+    conn.close()
+    window = time.monotonic() - t0
+    ts = sorted(times)
+    gaps = [b - a for a, b in zip(ts, ts[1:], strict=False)]
+    lat.sort()
+    return {"rps": len(lat) / window, "n": len(lat), "statuses": statuses, "closed": 0,
+            "p50": lat[len(lat) // 2], "p99": lat[int(len(lat) * 0.99)], "max": lat[-1],
+            "cpu": (cpu_s(pid) - c0) / window * 100, "polls": len(ts),
+            "max_gap": max(gaps) if gaps else None}
+
+
 def publish_cost_us(ticks: int = 2000) -> tuple[float, float]:
     """The loop's side: one SnapshotBox.publish against one tick of the loop itself, in
     process (the tests' scripted machine with the base config: 5 signals, SimulatedClock)."""
@@ -147,8 +323,15 @@ def publish_cost_us(ticks: int = 2000) -> tuple[float, float]:
 
 
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--client":
+        client_main(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))
+        return 0
+    if len(sys.argv) > 1 and sys.argv[1] == "--floor":
+        floor_main(sys.argv[2], sys.argv[3])
+        return 0
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--load-seconds", type=float, default=20.0)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="hmi-bench-"))
     hmi_port = free_port()
@@ -177,10 +360,29 @@ def main() -> int:
         window = time.monotonic() - t0
         cpu = {p.pid: (cpu_s(p.pid) - c0[p.pid]) / window * 100 for p in (bare, with_hmi)}
         mem = {p.pid: mem_kib(p.pid) for p in (bare, with_hmi)}
+        pace = {}
+        if args.load_seconds > 0:
+            bare.terminate()  # the pace runs alone with its simulator
+            bare.wait(15)
+            body = tmp / "state.json"
+            body.write_bytes(client.get("/api/state"))
+            port_file = tmp / "floor.port"
+            floor = subprocess.Popen([sys.executable, __file__, "--floor", str(body),
+                                      str(port_file)])
+            procs.append(floor)
+            while not port_file.exists() or not port_file.read_text():
+                time.sleep(0.05)
+            floor_port = int(port_file.read_text())
+            pace["page, calm (1 client, 20 req/s)"] = calm(hmi_port, args.load_seconds / 2,
+                                                           with_hmi.pid)
+            pace["page"] = load(hmi_port, args.load_seconds, with_hmi.pid)
+            pace["floor"] = load(floor_port, args.load_seconds, floor.pid)
+            pace["page again"] = load(hmi_port, args.load_seconds, with_hmi.pid)
     finally:
         for p in procs:  # the controllers first: their relay OFF needs their simulator
-            p.terminate()
-            p.wait(15)
+            if p.poll() is None:
+                p.terminate()
+                p.wait(15)
     a, b = mem[bare.pid], mem[with_hmi.pid]
     lat = sorted(client.latency_ms)
     print(f"machine: {platform.node()} {platform.machine()} {os.cpu_count()} CPUs, "
@@ -197,6 +399,22 @@ def main() -> int:
           f"{cpu[with_hmi.pid] / max(cpu[bare.pid], 1e-9):.2f} |")
     print(f"/api/state latency: median {statistics.median(lat):.1f} ms, "
           f"max {lat[-1]:.1f} ms over {len(lat)} requests")
+    if pace:
+        print(f"pace: 10 keep-alive clients on GET /api/state, {args.load_seconds:.0f} s each, "
+              f"body {len(body.read_bytes())} bytes")
+        print("| server | requests/s | answers | closed | p50 ms | p99 ms | max ms | "
+              "server CPU (% of a core) | CPU per request | polls seen | largest poll gap |")
+        print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for name, r in pace.items():
+            cpu_text = f"{r['cpu']:.0f} %" if r["cpu"] is not None else "-"
+            gap = f"{r['max_gap']:.3f} s" if r["max_gap"] is not None else "-"
+            per = f"{r['cpu'] * 1e4 / r['rps']:.0f} us" if r["cpu"] is not None else "-"
+            print(f"| {name} | {r['rps']:.0f} | {r['statuses']} | {r['closed']} | "
+                  f"{r['p50']:.2f} | {r['p99']:.2f} | {r['max']:.1f} | {cpu_text} | {per} | "
+                  f"{r['polls']} | {gap} |")
+        best = max(pace["page"]["rps"], pace["page again"]["rps"])  # type: ignore[type-var]
+        print(f"ratio page / floor: {pace['page']['rps'] / pace['floor']['rps']:.2f} and "
+              f"{pace['page again']['rps'] / pace['floor']['rps']:.2f} (best {best:.0f} req/s)")
     publish, tick = publish_cost_us()
     print(f"snapshot publish: {publish:.0f} us per tick, against {tick:.0f} us for the tick "
           f"itself (scripted machine, no Modbus; ratio {publish / tick:.2f})")

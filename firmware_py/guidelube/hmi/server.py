@@ -296,7 +296,10 @@ class _Exchange:
         self.do_GET()
 
     def do_GET(self) -> None:
-        url = urlsplit(self.path)
+        if self.path == "/api/state":  # the common case, without urlsplit
+            url = _STATE_URL
+        else:
+            url = urlsplit(self.path)
         path = url.path
         ctx = self.ctx
         snap = ctx.box.latest()
@@ -463,21 +466,33 @@ def _local_path(p: str) -> str:
 # -- the connections ------------------------------------------------------------------
 MAX_HEAD_BYTES = 16 * 1024
 _REASONS = {s.value: s.phrase for s in HTTPStatus}
+_STATE_URL = urlsplit("/api/state")
 _SECURITY = "".join(f"{k}: {v}\r\n" for k, v in SECURITY_HEADERS).encode("latin-1")
 # served by the connection thread itself: no database, no waiting (see _Reactor)
 _INLINE_PATHS = frozenset({"/api/state", "/static/app.css", "/static/app.js"})
+_SINGLE_HEADERS = frozenset({"host", "content-length", "cookie", "transfer-encoding"})
+
+
+_HEADS: dict[tuple[Any, ...], bytes] = {}  # the encoded heads of the common answers
 
 
 def encode_response(resp: Response, *, version: str, keep: bool, head: bool) -> bytes:
-    lines = [f"HTTP/1.1 {resp.status} {_REASONS.get(resp.status, '')}\r\n"
-             f"Server: guidelube\r\nContent-Length: {len(resp.body)}\r\n"]
-    for k, v in resp.headers:
-        lines.append(f"{k}: {v}\r\n")
-    if not keep:
-        lines.append("Connection: close\r\n")
-    elif version == "HTTP/1.0":
-        lines.append("Connection: keep-alive\r\n")
-    head_bytes = "".join(lines).encode("latin-1") + _SECURITY + b"\r\n"
+    key = (resp.status, tuple(resp.headers), len(resp.body), version, keep)
+    head_bytes = _HEADS.get(key)
+    if head_bytes is None:
+        lines = [f"HTTP/1.1 {resp.status} {_REASONS.get(resp.status, '')}\r\n"
+                 f"Server: guidelube\r\nContent-Length: {len(resp.body)}\r\n"]
+        for k, v in resp.headers:
+            lines.append(f"{k}: {v}\r\n")
+        if not keep:
+            lines.append("Connection: close\r\n")
+        elif version == "HTTP/1.0":
+            lines.append("Connection: keep-alive\r\n")
+        head_bytes = "".join(lines).encode("latin-1") + _SECURITY + b"\r\n"
+        if not any(k == "Set-Cookie" for k, _ in resp.headers):
+            if len(_HEADS) >= 256:
+                _HEADS.clear()
+            _HEADS[key] = head_bytes
     return head_bytes if head else head_bytes + resp.body
 
 
@@ -774,12 +789,12 @@ class _Reactor:
         if req is None:
             return
         conn.busy = True
-        self._watch(conn, 0)  # nothing read while it is worked on
-        path = urlsplit(req.target).path
+        path = req.target.partition("?")[0]
         if req.method in ("GET", "HEAD") and path in _INLINE_PATHS and (
                 path != "/api/state" or self.ctx.alarms.fresh(self.ctx.box.latest())):
-            self._respond(conn, self._answer(req))
+            self._respond(conn, self._answer(req))  # still watched for reading: no syscall
         else:
+            self._watch(conn, 0)  # nothing read while it is worked on
             self._jobs.put((conn, req))
 
     def _parse(self, conn: _Conn) -> Request | None:
@@ -803,16 +818,16 @@ class _Reactor:
         headers = _Headers()
         for line in lines[1:]:
             name, sep, value = line.partition(":")
-            name = name.strip().lower()
-            if not sep or not name or name != name.strip() or line[:1] in (" ", "\t"):
+            # no space before the colon, no folded (obsolete) continuation lines
+            if not sep or not name or name[0] in " \t" or name[-1] in " \t":
                 raise _BadRequest(400, "bad header line")
-            if name in headers and name in ("host", "content-length", "cookie",
-                                            "transfer-encoding"):
+            name = name.lower()
+            if name in headers and name in _SINGLE_HEADERS:
                 raise _BadRequest(400, f"{name} given twice")
             headers[name] = value.strip()
         if "transfer-encoding" in headers:
             raise _BadRequest(411, "Content-Length needed (no chunked bodies)")
-        length_text = headers.get("content-length")
+        length_text = dict.get(headers, "content-length")
         if length_text is None:
             if method == "POST":
                 raise _BadRequest(411, "Content-Length needed")
@@ -830,10 +845,10 @@ class _Reactor:
             return None
         body = bytes(buf[start:start + length])
         del buf[:start + length]
-        host = headers.get("host")
+        host = dict.get(headers, "host")
         if host is None and version == "HTTP/1.1":
             raise _BadRequest(400, "Host header needed")
-        connection = headers.get("connection", "").lower()
+        connection = dict.get(headers, "connection", "").lower()
         conn.keep = ("close" not in connection if version == "HTTP/1.1"
                      else "keep-alive" in connection)
         return Request(method, target, version, headers, body, conn.addr,
