@@ -7,12 +7,11 @@ import argparse
 import csv
 import io
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
-from guidelube.errors import ConfigError, DataFileError, InputError
+from guidelube.errors import ConfigError, InputError
 
 
 def register(sub: Any) -> None:
@@ -163,47 +162,20 @@ def run_friction(args: argparse.Namespace) -> int:
 
 
 def friction_csv(path: Path, cfg: Any) -> str:
-    """The CSV at `path` with the four friction columns added (or replaced)."""
+    """The CSV at `path` with the four friction columns added (or replaced); read by the
+    bounded reader (guidelube.csvread: line limit, duplicate names, the file's lines)."""
     from guidelube.core.friction import friction_forces
+    from guidelube.csvread import NumericTable
 
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise DataFileError(f"{path}: cannot read: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise DataFileError(f"{path}: not UTF-8 text") from None
-    reader = csv.DictReader(io.StringIO(text))
-    header = reader.fieldnames
-    if not header:
-        raise DataFileError(f"{path}: empty file, expected a header with {', '.join(FORCE_COLUMNS)}")
-    absent = [c for c in FORCE_COLUMNS if c not in header]
-    if absent:
-        raise DataFileError(f"{path}: missing column {', '.join(absent)}")
-    out_header = [c for c in header if c not in FRICTION_COLUMNS] + list(FRICTION_COLUMNS)
-    rows = []
-    for line_no, row in enumerate(reader, start=2):
-        if None in row:
-            raise DataFileError(f"{path}: line {line_no}: more fields than the header")
-        values = []
-        for col in FORCE_COLUMNS:
-            raw = row.get(col)
-            try:
-                v = float(raw) if raw is not None else math.nan
-            except ValueError:
-                v = math.nan
-            if not math.isfinite(v):
-                raise DataFileError(f"{path}: line {line_no}, column {col}: {raw!r} is not a number")
-            values.append(v)
-        forces = friction_forces(values[0], values[1], values[2], cfg)
-        for col, v in zip(
-            FRICTION_COLUMNS, (forces.fsx_n, forces.fkx_n, forces.fsz_n, forces.fkz_n), strict=True
-        ):
-            row[col] = f"{v:.2f}"
-        rows.append(row)
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=out_header, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
+    writer = csv.writer(buf, lineterminator="\n")
+    with NumericTable(path, FORCE_COLUMNS) as table:
+        kept = [i for i, c in enumerate(table.header) if c not in FRICTION_COLUMNS]
+        writer.writerow([table.header[i] for i in kept] + list(FRICTION_COLUMNS))
+        for _, fields, values in table.rows():
+            forces = friction_forces(values[0], values[1], values[2], cfg)
+            writer.writerow([fields[i] for i in kept] + [
+                f"{v:.2f}" for v in (forces.fsx_n, forces.fkx_n, forces.fsz_n, forces.fkz_n)])
     return buf.getvalue()
 
 
