@@ -147,6 +147,13 @@ def wait_for(sim: Sim, what: Any, *, machine_s: float, run: Run | None = None,
         time.sleep(0.02)
 
 
+def wait_machine(sim: Sim, seconds: float, wall_cap_s: float = 60.0) -> dict[str, Any]:
+    """Let `seconds` of machine time pass (polling the simulator's clock); its state then."""
+    start = sim.state()["time"]
+    return wait_for(sim, lambda s: s["time"] - start >= seconds, machine_s=seconds + 1e9,
+                    wall_cap_s=wall_cap_s)
+
+
 def _brief(st: dict[str, Any]) -> str:
     keys = ("time", "pump_starts", "pump_on_time_s", "oil_drained_ml", "faults")
     return json.dumps({k: st.get(k) for k in keys} | {"values": {

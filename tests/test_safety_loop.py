@@ -111,3 +111,86 @@ def test_a_relay_the_module_dropped_ends_its_delivery_at_the_last_poll_that_read
     clock.advance(30.0)
     g.request(False)
     assert abs(g.delivered_s() - 5.0) < 1e-9
+
+
+# -- the rules as pure judgements (controller/safety.py), over random values ---------------
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+current = st.one_of(st.none(), st.floats(0.0, 20.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(z=current, x=current, spindle=current)
+def test_evidence_of_work_beats_evidence_of_rest(z, x, spindle):
+    from guidelube.controller.safety import judge_currents
+
+    v = judge_currents({"z_current": z, "x_current": x, "spindle_current": spindle},
+                       dead_a=0.05, feed_work_a=0.2, spindle_work_a=1.0)
+    work = {"z_current": z is not None and z >= 0.2, "x_current": x is not None and x >= 0.2,
+            "spindle_current": spindle is not None and spindle >= 1.0}
+    for axis, value in (("z_current", z), ("x_current", x)):
+        others_work = any(w for r, w in work.items() if r != axis)
+        expected = value is not None and value < 0.05 and others_work
+        assert (axis in v.dead) == expected, (axis, z, x, spindle, v)
+    # idle (nothing dead, nothing working) only when every signal the box has agrees
+    if not v.dead and not any(work.values()):
+        assert all(c is None or c < 1.0 for c in (z, x, spindle))
+
+
+def test_a_dead_z_clamp_beside_a_working_spindle_is_named():
+    from guidelube.controller.safety import judge_currents
+
+    v = judge_currents({"z_current": 0.0, "x_current": 0.8, "spindle_current": 4.9},
+                       dead_a=0.05, feed_work_a=0.2, spindle_work_a=1.0)
+    assert v.message == ("z_current reads 0.00 A while spindle_current 4.90 A, x_current "
+                         "0.80 A shows work: a dead clamp or transducer, not an idle axis")
+    idle = judge_currents({"z_current": 0.0, "x_current": 0.0, "spindle_current": 0.1},
+                          dead_a=0.05, feed_work_a=0.2, spindle_work_a=1.0)
+    assert not idle.dead  # all agree: at rest
+
+
+@settings(max_examples=300, deadline=None)
+@given(planned=st.floats(1.0, 60.0), fraction=st.floats(0.0, 1.2),
+       pause=st.floats(20.0, 3600.0), min_off=st.floats(0.0, 19.0))
+def test_oil_is_what_the_relay_did(planned, fraction, pause, min_off):
+    from guidelube.controller.safety import judge_delivery
+
+    delivered = planned * fraction
+    v = judge_delivery(planned, delivered, pause_s=pause, min_off_s=min_off, tolerance_s=1.0)
+    assert v.on_s == max(0.0, delivered)  # the record is the relay's figure, never the plan
+    if delivered >= planned - 1.0:
+        assert v.status == "completed" and v.alarm is None and v.pause_s == pause
+    else:
+        assert v.status == "aborted" and v.alarm in ("pump_refused", "pump_shortened")
+        assert min_off <= v.pause_s <= max(min_off, pause * fraction) + 1e-9
+        assert v.pause_s < pause  # never a full pause after oil that never came
+
+
+def test_a_watchdog_not_armed_is_an_alarm_and_a_vendor_set_one_is_not_judged():
+    from guidelube.controller.safety import judge_watchdogs
+    from guidelube.io.watchdog import WatchdogStatus
+
+    ok = {"pump": WatchdogStatus("pump", "wago", "armed", "", 0.0),
+          "adam": WatchdogStatus("adam", "adam-6060", "vendor_set", "", 0.0)}
+    assert judge_watchdogs(ok) is None
+    bad = dict(ok, pump=WatchdogStatus("pump", "wago", "not_armed", "found stopped", 1.0))
+    assert judge_watchdogs(bad) == "module watchdog not armed: pump: not_armed (found stopped)"
+
+
+def test_a_shortened_pause_brings_the_next_cycle_sooner():
+    from guidelube.config.control import ControlConfig
+    from guidelube.core.control_law import ordinary_decision
+    from guidelube.core.cycle import LubricationCycle, Phase
+
+    control = ControlConfig(ordinary_on_s=10.0, ordinary_off_s=300.0)
+    cycle = LubricationCycle(control)
+    cycle.tick(0.0, lambda: ordinary_decision(control))
+    cycle.tick(10.0, lambda: None)
+    assert cycle.state.phase is Phase.PAUSING and cycle.state.until == 310.0
+    cycle.shorten_pause(12.0)
+    assert cycle.state.until == 22.0
+    cycle.shorten_pause(500.0)  # never longer than planned
+    assert cycle.state.until == 22.0
+    assert [t.kind for t in cycle.tick(22.0, lambda: ordinary_decision(control))] == [
+        "cycle_started"]

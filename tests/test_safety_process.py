@@ -61,3 +61,36 @@ def test_run_on_a_damaged_state_file_keeps_running_on_the_timer_with_the_alarm_o
     aside = [p for p in tmp_path.glob("state.db.damaged-*")
              if not p.name.endswith(("-wal", "-shm"))]
     assert len(aside) == 1 and aside[0].read_bytes() == original
+
+
+def test_an_alarm_raised_before_a_restart_clears_within_polls_of_its_cause_going_away(
+        tmp_path, origin):
+    """Finding 8: started with the thermocouple module unreachable, then restarted with it
+    fixed: `sensor_temperature` stayed active for ever. Now every restored alarm is judged
+    again: it clears within a few polls of the restart."""
+    from safety_process_support import db_rows
+
+    db = tmp_path / "state.db"
+    sim = Sim(origin)
+    try:
+        cfg = write_config(tmp_path, sim.port)
+        sim.fault("device-offline:tc")
+        run = Run(cfg, origin, "--duration", "40")
+        rc, err = run.wait()
+        assert rc == 0, err[-2000:]
+        active = {r[0] for r in db_rows(db, "SELECT code FROM alarms WHERE cleared_at IS NULL")}
+        assert "sensor_temperature" in active
+        sim.clear("device-offline:tc")
+        restarted_at = sim.state()["time"]
+        run = Run(cfg, origin, "--duration", "30")
+        rc, err = run.wait()
+        assert rc == 0, err[-2000:]
+        rows = db_rows(db, "SELECT raised_at, cleared_at FROM alarms WHERE code = "
+                       "'sensor_temperature' ORDER BY id")
+    finally:
+        sim.stop()
+    assert rows and rows[-1][1] is not None, "sensor_temperature still active"
+    # raised in the first run, cleared in the second: within its start-up (a process start
+    # is 1-3 s of wall time, 20-60 machine s at x20) and a few polls of 1 s
+    assert rows[-1][0] < restarted_at < rows[-1][1]
+    assert rows[-1][1] - restarted_at < 60.0 + 5.0, rows

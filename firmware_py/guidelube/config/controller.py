@@ -83,6 +83,11 @@ class SupervisionConfig(Section):
     """The pressure switch still closed this long after OFF means a stuck relay, s."""
     idle_after_s: float = Field(600.0, gt=0, le=604_800)
     """No motion for this long makes the machine idle: due cycles are skipped, s."""
+    dead_current_a: float = Field(0.05, ge=0, le=10)
+    """A feed-axis current below this while another current shows work is a dead clamp or
+    transducer (`sensor_current`), not an idle axis: a powered axis drive draws more, A."""
+    spindle_work_a: float = Field(1.0, gt=0, le=1_000)
+    """A spindle current at or above this is evidence the machine works, A."""
     max_gap_s: float = Field(1800.0, gt=0, le=604_800)
     """An idle machine that moved since the last lubrication is lubricated after this, s."""
     lube_on_resume_after_s: float = Field(1800.0, gt=0, le=604_800)

@@ -254,3 +254,12 @@ class LubricationCycle:
             s, phase=Phase.PAUSING, since=now, until=now + s.decision.pause_s
         )
         return [t]
+
+    def shorten_pause(self, pause_s: float) -> None:
+        """The pause now running lasts at most `pause_s` from its start: after a pump
+        phase that delivered less than planned (refused or cut by the relay guard, the
+        module dropped the relay), the next one comes sooner (controller/safety.py)."""
+        s = self._state
+        if s.phase is not Phase.PAUSING or s.since is None or s.until is None:
+            return
+        self._state = replace(s, until=min(s.until, s.since + max(0.0, pause_s)))
