@@ -10,6 +10,7 @@ import csv
 import io
 import json
 import threading
+import time
 import uuid
 from collections.abc import Iterator
 from datetime import UTC, datetime
@@ -290,3 +291,49 @@ def test_status_reads_the_last_recorded_state_when_the_broker_is_unreachable(
     assert "the last recorded state from" in captured.err
     # without --db an unreachable broker stays an error
     assert main(["fleet", "status", "--broker", f"mqtt://127.0.0.1:{broker.port}"]) == 2
+
+
+def test_messages_the_database_would_refuse_are_ignored_and_the_recorder_goes_on(
+    broker: Broker, pg_url: str
+) -> None:
+    store = open_store(pg_url)
+    stop, ready = threading.Event(), threading.Event()
+    result: dict[str, int] = {}
+    opts = BrokerOptions(url=f"mqtt://127.0.0.1:{broker.port}",
+                         client_id=f"rec-{uuid.uuid4().hex[:6]}")
+
+    def go() -> None:
+        result.update(record(opts, store, stop=stop, ready=ready, batch_s=2.0))
+
+    t = threading.Thread(target=go)
+    t.start()
+    good = [lube("m1", i, DAY1 + i, 10.0) for i in (1, 2, 3)]
+    bad = [
+        {**lube("m1", 4, DAY1 + 4, 10.0), "x": 1e999},  # Infinity: not JSON for jsonb
+        {**lube("m1", 5, DAY1 + 5, 10.0), "reasons": ["a\u0000b"]},  # NUL: not text
+        {**lube("m1", 6, DAY1 + 6, 10.0), "machine": "\ud800"},  # a lone surrogate
+        lube("m1", 7, DAY1 + 7, 1e300),  # no pump pumps that
+    ]
+    try:
+        assert ready.wait(20)
+        # one batch (batch_s 2 s) holds the good and the bad ones
+        for e in [good[0], *bad, good[1]]:
+            publish_once(broker.port, "guidelube/v1/s1/m1/event/lube",
+                         json.dumps(e, allow_nan=True))
+        deadline = time.monotonic() + 30
+        while len(store.query("SELECT event_id FROM guidelube_events")) < 2:
+            assert time.monotonic() < deadline, "the batch was never stored"
+            time.sleep(0.05)
+        # and the recorder is still there for the next one
+        publish_once(broker.port, "guidelube/v1/s1/m1/event/lube", json.dumps(good[2]))
+        while len(store.query("SELECT event_id FROM guidelube_events")) < 3:
+            assert time.monotonic() < deadline and t.is_alive(), "the recorder stopped"
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        t.join(20)
+    ids = sorted(r[0] for r in store.query("SELECT event_id FROM guidelube_events"))
+    store.close()
+    assert ids == ["m1-1", "m1-2", "m1-3"]
+    assert (result["stored"], result["ignored"]) == (3, 4)
+    assert rollup(pg_url)[("m1", "2026-12-01")][:2] == (3, 30.0)

@@ -37,6 +37,7 @@ from guidelube_tools.fleet.store import (
     SqliteStore,
     StateRow,
     TelemetryRow,
+    Written,
     compact,
     event_from_body,
     open_store,
@@ -70,7 +71,13 @@ def parse_message(topic: str, payload: bytes, received_at: float,
         return None
     try:
         body = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
+        # what PostgreSQL cannot store (NUL, a lone surrogate) would refuse the whole batch
+        # again at every redelivery: such a message is ignored here
+        dumped = json.dumps(body, ensure_ascii=False)
+        dumped.encode("utf-8")
+        if "\\u0000" in dumped:
+            return None
+    except (ValueError, UnicodeError, RecursionError):
         return None
     if not isinstance(body, dict) or not _time_ok(body.get("time")):
         return None
@@ -95,6 +102,8 @@ def parse_message(topic: str, payload: bytes, received_at: float,
         return None
     if not _name_ok(body.get("event_id")):
         return None
+    if parsed.name == "lube" and not _amount_ok(body.get("oil_ml")):
+        return None  # a lube event's oil is what it is for
     return event_from_body(
         body, event_id=body["event_id"], site=parsed.site, machine=parsed.machine,
         kind=parsed.name, seq=seq, time=t, mode=_mode(parsed.name, body),
@@ -111,8 +120,57 @@ def _mode(kind: str, body: dict[str, Any]) -> Any:
     return body.get("mode")
 
 
+MAX_AMOUNT = 1e9  # ml or s: far above any real pump cycle, far below the rollup's integers
+
+
+def _amount_ok(v: Any) -> bool:
+    return (isinstance(v, int | float) and not isinstance(v, bool)
+            and 0 <= float(v) <= MAX_AMOUNT)
+
+
 def _float(v: Any) -> float | None:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
+
+
+def _write_isolating(store: PostgresStore | SqliteStore, batch: Batch,
+                     counts: dict[str, int]) -> Written:
+    """Write the batch; when the database refuses its data (a value out of a column's
+    range), write its rows one by one and leave out (count as ignored) those it refuses,
+    so that one bad message cannot stop every recorder at every redelivery. Any other
+    error (the database down, a permission) is raised: nothing is acknowledged."""
+    try:
+        return store.write(batch)
+    except Exception as exc:
+        if not _is_data_error(exc):
+            raise
+    new: list[str] = []
+    dup = tele = states = 0
+    for row in [*batch.events, *batch.telemetry, *batch.states]:
+        one = Batch()
+        getattr(one, {EventRow: "events", TelemetryRow: "telemetry",
+                      StateRow: "states"}[type(row)]).append(row)
+        try:
+            w = store.write(one)
+        except Exception as exc:
+            if not _is_data_error(exc):
+                raise
+            counts["ignored"] += 1
+            if isinstance(row, EventRow):
+                batch.events.remove(row)
+            continue
+        new += w.new_event_ids
+        dup += w.duplicates
+        tele += w.telemetry
+        states += w.states
+    return Written(new, dup, tele, states)
+
+
+def _is_data_error(exc: Exception) -> bool:
+    try:
+        import psycopg
+    except ImportError:  # pragma: no cover - SQLite only
+        return False
+    return isinstance(exc, psycopg.errors.DataError)
 
 
 @dataclass(frozen=True)
@@ -178,7 +236,7 @@ def record(
             else:
                 counts["ignored"] += 1
         try:
-            written = store.write(batch)
+            written = _write_isolating(store, batch, counts)
         except Exception as exc:
             # nothing acknowledged: the broker keeps the batch and delivers it again
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]

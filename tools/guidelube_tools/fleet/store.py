@@ -945,7 +945,7 @@ def event_from_body(body: dict[str, Any], *, event_id: str, site: str, machine: 
                     seq: int, time: float, mode: Any, oil_ml: Any, received_at: float,
                     payload_mode: str) -> EventRow:
     base, run_s = _num(body.get("baseline_ml")), _num(body.get("run_s"))
-    if base is None or run_s is None or base < 0 or run_s < 0:
+    if base is None or run_s is None or not (0 <= base <= 1e9 and 0 <= run_s <= 1e9):
         base = run_s = None  # no machine-time baseline: the report counts one timer cycle
     level = body.get("level")
     return EventRow(
