@@ -128,3 +128,23 @@ def test_export_train_check_loop_end_to_end_with_allow_lubricated(box_db, export
     assert report["span"]["ok"] is True
     # grouped CV picks a linear regression for these currents (issue 11): 6.3 % on its rows
     assert report["rows"] == n_good and report["mape_pct"] < 8
+
+
+def test_fis_check_refuses_a_dry_current_model_against_lubricated_currents(exported, tmp_path):
+    """`fis check` on a dry-current model (the shipped one) with --target IZ_lubricated_A
+    passed with a 30 % MAPE and no word; it refuses as `train` does, and with
+    --allow-lubricated measures with a warning."""
+    from guidelube.fis import load_fis
+
+    out, _ = exported
+    dry = Path(__file__).resolve().parents[1] / "firmware_py/guidelube/models/current_default.json"
+    assert load_fis(dry).role == "current"
+    refused = _cli("fis", "check", str(dry), "--data", str(out), "--target", "IZ_lubricated_A")
+    assert refused.returncode == 2 and refused.stdout == ""
+    assert refused.stderr.count("\n") == 1 and "measured with lubrication" in refused.stderr
+    assert "--allow-lubricated" in refused.stderr
+    allowed = _cli("fis", "check", str(dry), "--data", str(out), "--target", "IZ_lubricated_A",
+                   "--allow-lubricated", "--json")
+    assert allowed.returncode == 0, allowed.stderr
+    assert "warning" in allowed.stderr and "different quantities" in allowed.stderr
+    assert json.loads(allowed.stdout)["rows"] > 0

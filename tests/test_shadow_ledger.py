@@ -270,3 +270,18 @@ def test_status_text_at_the_low_level_before_a_day_of_use_is_recorded(tmp_path):
     assert "refill: now: the estimate is at or below the low level (100 ml)" in r.stdout
     doc = json.loads(_status(path, "--json").stdout)
     assert doc["refill"]["refill_days"] == 0.0 and doc["refill"]["daily_use_ml"] is None
+
+
+def test_history_reads_the_ledger_again_only_when_a_cycle_was_recorded(db):
+    """The page's ledger is cached between cycles (a long shadow trial costs its read once
+    per cycle, not per request), and a new cycle shows at the next request."""
+    reader = HistoryReader(db)
+    first = reader.shadow(NOW)
+    assert reader.shadow(NOW) is first  # nothing recorded since: the same reading
+    store = StateStore(db, machine="lathe-1")
+    _cycle(store, 200, NOW - 30, _smart(4, 22.0), [])
+    store.close()
+    after = reader.shadow(NOW)
+    reader.close()
+    assert after["cycles"] == first["cycles"] + 1
+    assert after["levels"]["4"]["cycles"] == 1

@@ -56,6 +56,10 @@ def register(sub: Any) -> None:
                    "(default: the built-in levels, no margin)")
     c.add_argument("--max-mape", type=float, metavar="PCT",
                    help="refuse (exit 1) when the MAPE on --data is above PCT")
+    c.add_argument("--allow-lubricated", action="store_true",
+                   help="measure a dry-current model against a current measured with "
+                   "lubrication (--target IZ_lubricated_A from `export cuts`) anyway, with a "
+                   "warning: the two are not the same quantity")
     c.add_argument("--json", action="store_true", help="machine-readable output")
     c.set_defaults(func=run_check)
 
@@ -212,6 +216,13 @@ def run_check(args: argparse.Namespace) -> int:
     if args.data is not None and not args.target:
         raise InputError("fis check: --data needs --target COL (the measured output)")
     model = _load(args.file)
+    lubricated = _lubricated_against_dry(model, args.target)
+    if lubricated and not args.allow_lubricated:
+        raise InputError(lubricated + "; record a dry-running campaign (docs/trainer.md), or "
+                         "give --allow-lubricated to measure it anyway")
+    if lubricated:
+        print(f"guidelube: warning: {lubricated}: the figures below compare different "
+              "quantities", file=sys.stderr)
     info = _summary(args.file, model)
     info["scan"] = _scan(model)
     try:
@@ -283,6 +294,20 @@ def run_check(args: argparse.Namespace) -> int:
     if prov.data_sha256:
         print(f"  data       sha256:{prov.data_sha256}")
     return 0
+
+
+def _lubricated_against_dry(model: FisModel, target: str | None) -> str | None:
+    """Why measuring this model against `target` compares unlike things, or None: a current
+    model predicts the dry current (I_dry), a column `export cuts` labels lubricated
+    (IZ_lubricated_A) is the current on oiled guideways, lower by what the film saves (the
+    same refusal as `guidelube train`, unless the model was itself trained on one)."""
+    if not target or "lubricated" not in target.lower() or model.role != "current":
+        return None
+    options = model.provenance.options if model.provenance is not None else None
+    if isinstance(options, dict) and options.get("lubricated_target"):
+        return None
+    return (f"--target {target}: this current was measured with lubrication; "
+            f"{model.name or 'the model'} predicts the dry current (I_dry)")
 
 
 def _check_data(args: argparse.Namespace, model: FisModel) -> dict[str, Any]:

@@ -20,6 +20,8 @@ class HistoryReader:
         self.path = db_path
         self._conn: sqlite3.Connection | None = None
         self._lock = threading.Lock()
+        self._shadow_cache: tuple[Any, tuple[dict[str, Any],
+                                             list[tuple[float, float, float]]]] | None = None
 
     def _c(self) -> sqlite3.Connection:
         if self._conn is None:
@@ -78,17 +80,31 @@ class HistoryReader:
 
     def shadow(self, now: float) -> dict[str, Any]:
         """The shadow ledger (guidelube.state.shadow), as `guidelube status` gives it."""
-        from guidelube.state.shadow import shadow_ledger
+        return self._shadow(now)[0]
 
-        with self._lock:
-            return shadow_ledger(self._c(), now, recent=20)
-
-    def shadow_curve(self) -> list[tuple[float, float, float]]:
+    def shadow_curve(self, now: float | None = None) -> list[tuple[float, float, float]]:
         """Cumulative pumped and would-have oil of the shadow cycles, for the chart."""
-        from guidelube.state.shadow import shadow_curve
+        import time
+
+        return self._shadow(time.time() if now is None else now)[1]
+
+    def _shadow(self, now: float) -> tuple[dict[str, Any], list[tuple[float, float, float]]]:
+        """Ledger and curve, read again only when a cycle was recorded or ended, or the
+        local day changed, since the last reading (two index look-ups tell): a page load
+        then costs the same on a year of records as on a day (a long shadow trial costs
+        its read once per cycle, not once per request)."""
+        from guidelube.state import local_day
+        from guidelube.state.shadow import shadow_curve, shadow_ledger
 
         with self._lock:
-            return shadow_curve(self._c())
+            c = self._c()
+            key = (tuple(c.execute("SELECT (SELECT MAX(cycle_no) FROM cycles),"
+                                   " (SELECT MAX(ended_at) FROM cycles)").fetchone()),
+                   local_day(now))
+            if self._shadow_cache is None or self._shadow_cache[0] != key:
+                self._shadow_cache = (key, (shadow_ledger(c, now, recent=20),
+                                            shadow_curve(c)))
+            return self._shadow_cache[1]
 
 
 def oil_summary(counters: dict[str, dict[str, dict[str, float]]], today: str,

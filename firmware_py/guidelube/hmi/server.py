@@ -354,7 +354,7 @@ class _Exchange:
             counters = ctx.history.counters()
             reservoir = ctx.history.reservoir()
             oil = ctx.history.oil_since(trace[0][0]) if trace else []
-            shadow, curve = ctx.history.shadow(now), ctx.history.shadow_curve()
+            shadow, curve = ctx.history.shadow(now), ctx.history.shadow_curve(now)
         except Exception as exc:
             log.debug("history not read: %s", exc)
             cycles, counters, reservoir, oil, shadow, curve = [], {}, {}, [], None, []
