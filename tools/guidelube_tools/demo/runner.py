@@ -241,7 +241,8 @@ class LiveView:
         now = time.monotonic()
         if now - self._last_plain >= 2.0:  # not a terminal: one line every 2 s
             self._last_plain = now
-            line = f"[{row['clock']}] " + "  ".join(f"{k}={v}" for k, v in row["fields"][:9])
+            line = f"[{row['clock']}] " + "  ".join(
+                f"{k.strip()}={v}" for k, v in row["fields"][:10])
             sys.stdout.write(line + "\n")
             sys.stdout.flush()
 
@@ -274,19 +275,31 @@ def live_row(sim_state: dict[str, Any] | None, db: dict[str, Any], opts: DemoOpt
     ordinary = _ordinary_oil_so_far(now - t0, control.ordinary_on_s, control.ordinary_off_s,
                                     control.pump_flow_ml_min)
     temps = "/".join(_fmt(vals.get(f"temp_t{c}"), ".1f") for c in "abcd")
+    cond = inputs.get("conditions") or {}
+    # the decision shown is the last cycle's, taken for the job of its start: labelled so,
+    # never read as a decision for the job now running beside it
+    decided = ("-" if last is None else
+               f"#{last.get('cycle_no')} for S {_fmt(cond.get('speed_rpm'), 'g')} rpm, DOC "
+               f"{_fmt(cond.get('doc_mm'), 'g')} mm, f {_fmt(cond.get('feed_mm_rev'), 'g')}"
+               + (" (smart, recorded in shadow)" if opts.mode == "shadow" and shadow else ""))
+    # until a cut under those conditions was measured, the decision used I_dry for IM
+    # (R = 1): that is not a measured IM and is not shown as one
+    measured = not any("IM not measured" in str(r) for r in (last or {}).get("reasons") or [])
+    im = _fmt(inputs.get("im_z_a"), ".2f", " A") if measured else "not measured yet (R = 1)"
     fields = [
-        ("job", f"{job.get('name', '-')}: S {_fmt(job.get('speed_rpm'), 'g')} rpm, DOC "
-                f"{_fmt(job.get('doc_mm'), 'g')} mm, f {_fmt(job.get('feed_mm_rev'), 'g')}"),
+        ("job now", f"{job.get('name', '-')}: S {_fmt(job.get('speed_rpm'), 'g')} rpm, DOC "
+                    f"{_fmt(job.get('doc_mm'), 'g')} mm, f {_fmt(job.get('feed_mm_rev'), 'g')}"),
         ("Z current", _fmt(vals.get("z_current"), ".2f", " A")),
         ("X current", _fmt(vals.get("x_current"), ".2f", " A")),
         ("spindle", _fmt(vals.get("spindle_current"), ".2f", " A")),
         ("temps TA/TB/TC/TD", temps + " C"),
-        ("F_dry", _fmt(inputs.get("f_dry_z_n"), ".1f", " N")),
-        ("I_dry", _fmt(inputs.get("i_dry_z_a"), ".2f", " A")),
-        ("IM", _fmt(inputs.get("im_z_a"), ".2f", " A")),
-        ("R", _fmt((shown or {}).get("ratio"), ".2f")),
-        ("level", str((shown or {}).get("level") or "-")),
-        ("PRI", _fmt((shown or {}).get("pri_s"), "g", " s")),
+        ("last cycle's decision", decided),
+        ("  F_dry", _fmt(inputs.get("f_dry_z_n"), ".1f", " N")),
+        ("  I_dry", _fmt(inputs.get("i_dry_z_a"), ".2f", " A")),
+        ("  IM", im),
+        ("  R", _fmt((shown or {}).get("ratio"), ".2f")),
+        ("  level", str((shown or {}).get("level") or "-")),
+        ("  PRI", _fmt((shown or {}).get("pri_s"), "g", " s")),
         ("pump", "ON" if vals.get("pump_relay") is True else "off"),
         ("oil so far", f"{db['oil_ml']:.1f} ml (ordinary mode: {ordinary:.1f} ml)"),
         ("alarms", ", ".join(a["code"] for a in db.get("alarms", [])) or "none"),
@@ -338,6 +351,47 @@ def level_results(cycles: list[dict[str, Any]], mode: str, control: Any) -> list
     return sorted(out, key=lambda r: r["level"])
 
 
+def plot_data(samples: list[dict[str, Any]], cycles: list[dict[str, Any]], t0: float,
+              control: Any) -> dict[str, Any]:
+    """What the demo's plot draws, in machine minutes: the job bands (each run of cycles
+    under the same cutting conditions, labelled with its level), the pump's ON time per
+    cycle (s), and both cumulative oil curves over the same span (0 to the run's end)."""
+    ts = [(s["time"] - t0) / 60 for s in samples if s["z_current"] is not None]
+    ends = [((c.get("ended_at") or c["started_at"]) - t0) / 60 for c in cycles]
+    end = max([0.0, *ts, *ends])
+    bands: list[list[Any]] = []
+    for c in cycles:
+        cond = (c.get("inputs") or {}).get("conditions") or {}
+        key = (cond.get("speed_rpm"), cond.get("doc_mm"), cond.get("feed_mm_rev"))
+        level = c.get("level") or (c.get("shadow") or {}).get("level")
+        start = (c["started_at"] - t0) / 60
+        if bands and bands[-1][3] == key:
+            if bands[-1][2] is None and level is not None:
+                bands[-1][2] = level
+            continue
+        if bands:
+            bands[-1][1] = start
+        bands.append([start, end, level, key])
+    pump = [((c["started_at"] - t0) / 60, (c["on_s"] or c["pri_s"]) / 60,
+             float(c["on_s"] or c["pri_s"])) for c in cycles]
+    xs, ys, acc = [0.0], [0.0], 0.0
+    for c in cycles:
+        if c["status"] != "completed":
+            continue
+        acc += float(c["oil_ml"])
+        xs.append((c["ended_at"] - t0) / 60)
+        ys.append(acc)
+    xs.append(end)  # held to the run's end: both curves span the same time
+    ys.append(acc)
+    grid = [end * k / 200 for k in range(200)] + [end]
+    ordinary = [_ordinary_oil_so_far(g * 60, control.ordinary_on_s, control.ordinary_off_s,
+                                     control.pump_flow_ml_min) for g in grid]
+    return {"current": (ts, [s["z_current"] for s in samples if s["z_current"] is not None]),
+            "bands": [(a, b, f"level {lv}" if lv is not None else f"job {i + 1}")
+                      for i, (a, b, lv, _) in enumerate(bands)],
+            "pump": pump, "oil": (xs, ys), "ordinary": (grid, ordinary), "end": end}
+
+
 def plot(path: Path, samples: list[dict[str, Any]], cycles: list[dict[str, Any]],
          t0: float, control: Any) -> None:
     import matplotlib
@@ -345,32 +399,28 @@ def plot(path: Path, samples: list[dict[str, Any]], cycles: list[dict[str, Any]]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    d = plot_data(samples, cycles, t0, control)
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    ts = [(s["time"] - t0) / 60 for s in samples if s["z_current"] is not None]
-    axes[0].plot(ts, [s["z_current"] for s in samples if s["z_current"] is not None], lw=0.7)
+    for i, (a, b, label) in enumerate(d["bands"]):  # the job (and its level) behind each panel
+        for ax in axes:
+            ax.axvspan(a, b, color="0.92" if i % 2 == 0 else "0.97", zorder=0)
+        axes[0].text((a + b) / 2, 1.0, label, transform=axes[0].get_xaxis_transform(),
+                     ha="center", va="bottom", fontsize=8)
+    axes[0].plot(*d["current"], lw=0.7)
     axes[0].set_ylabel("Z current (A)")
-    for c in cycles:
-        start = (c["started_at"] - t0) / 60
-        dur = (c["on_s"] or c["pri_s"]) / 60
-        axes[1].broken_barh([(start, dur)], (0, 1), color="tab:blue")
-    axes[1].set_ylabel("pump ON")
-    axes[1].set_yticks([])
-    done = [c for c in cycles if c["status"] == "completed"]
-    xs, ys, acc = [0.0], [0.0], 0.0
-    for c in done:
-        acc += float(c["oil_ml"])
-        xs.append((c["ended_at"] - t0) / 60)
-        ys.append(acc)
-    axes[2].step(xs, ys, where="post", label="guidelube (this run)")
-    end = max(xs[-1], ts[-1] if ts else 0.0)
-    grid = [end * k / 200 for k in range(201)]
-    axes[2].plot(grid, [_ordinary_oil_so_far(g * 60, control.ordinary_on_s,
-                                             control.ordinary_off_s, control.pump_flow_ml_min)
-                        for g in grid], "--", label="ordinary mode (maker's timer)")
+    for start, dur, on_s in d["pump"]:
+        axes[1].bar(start, on_s, width=max(dur, d["end"] / 500), align="edge",
+                    color="tab:blue")
+    axes[1].set_ylabel("pump ON per cycle (s)")
+    axes[1].set_ylim(bottom=0)
+    axes[2].step(*d["oil"], where="post", label="guidelube (this run)")
+    axes[2].plot(*d["ordinary"], "--", label="ordinary mode (maker's timer)")
     axes[2].set_ylabel("cumulative oil (ml)")
     axes[2].set_xlabel("machine time (min)")
+    axes[2].set_xlim(0, d["end"] or 1)
     axes[2].legend()
-    fig.suptitle("guidelube demo: Z current, pump activity, cumulative oil")
+    fig.suptitle("guidelube demo: Z current, pump ON time, cumulative oil (bands: jobs)",
+                 y=0.995)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
