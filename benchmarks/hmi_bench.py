@@ -34,6 +34,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -376,7 +377,14 @@ def main() -> int:
             pace["page, calm (1 client, 20 req/s)"] = calm(hmi_port, args.load_seconds / 2,
                                                            with_hmi.pid)
             pace["page"] = load(hmi_port, args.load_seconds, with_hmi.pid)
+            # the polls while the floor is loaded: the same machine load, the page idle
+            beside: dict[str, dict[str, object]] = {}
+            sampler = threading.Thread(target=lambda: beside.update(
+                r=calm(hmi_port, args.load_seconds, with_hmi.pid)))
+            sampler.start()
             pace["floor"] = load(floor_port, args.load_seconds, floor.pid)
+            sampler.join()
+            pace["page beside the floor's load (1 client, 20 req/s)"] = beside["r"]
             pace["page again"] = load(hmi_port, args.load_seconds, with_hmi.pid)
     finally:
         for p in procs:  # the controllers first: their relay OFF needs their simulator

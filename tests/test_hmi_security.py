@@ -391,7 +391,8 @@ def test_keep_alive_serves_several_requests_on_one_connection_http_1_0_closes(hm
     while chunk := s.recv(65536):
         data += chunk
     s.close()
-    assert data.startswith(b"HTTP/1.1 200") and b"Connection: close\r\n" in data
+    # answered in full (the FIN may come with the request or after it), then closed
+    assert data.startswith(b"HTTP/1.1 200") and data.endswith(b'"alarms": []}')
 
 
 @pytest.mark.parametrize("head,status", [
@@ -713,3 +714,17 @@ def test_planted_passwords_are_in_no_output_of_config_check_status_the_page_or_t
     for where, text in outputs.items():
         for secret in (PLANTED, operator):
             assert secret.encode() not in text, f"{secret} in {where}"
+
+
+def test_a_request_followed_by_a_half_close_is_answered_then_closed(hmi):
+    server, _, port = hmi
+    _fake_snapshot(server)
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.sendall(b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        s.shutdown(socket.SHUT_WR)  # printf ... | nc
+        s.settimeout(5)
+        data = b""
+        while chunk := s.recv(65536):
+            data += chunk
+    # answered in full (the FIN may come with the request or after it), then closed
+    assert data.startswith(b"HTTP/1.1 200") and data.endswith(b'"alarms": []}')

@@ -31,6 +31,7 @@ import queue
 import selectors
 import socket
 import ssl
+import sys
 import threading
 import time
 from collections import deque
@@ -465,6 +466,7 @@ def _local_path(p: str) -> str:
 
 # -- the connections ------------------------------------------------------------------
 MAX_HEAD_BYTES = 16 * 1024
+SWITCH_INTERVAL_S = 0.0005
 _REASONS = {s.value: s.phrase for s in HTTPStatus}
 _STATE_URL = urlsplit("/api/state")
 _SECURITY = "".join(f"{k}: {v}\r\n" for k, v in SECURITY_HEADERS).encode("latin-1")
@@ -513,7 +515,7 @@ class _Conn:
     """One client connection as the reactor keeps it: what has arrived, what is to go."""
 
     __slots__ = ("sock", "addr", "inbuf", "out", "deadline", "opened", "busy", "keep",
-                 "handshaking", "events", "closed", "served")
+                 "handshaking", "events", "closed", "served", "half_closed")
 
     def __init__(self, sock: socket.socket, addr: tuple[str, int], deadline: float,
                  now: float) -> None:
@@ -529,6 +531,7 @@ class _Conn:
         self.events = 0
         self.closed = False
         self.served = 0  # requests answered on it
+        self.half_closed = False  # the client shut its side: answer, then close
 
 
 class _Reactor:
@@ -761,7 +764,16 @@ class _Reactor:
             except ssl.SSLWantWriteError:
                 break
             if not data:
-                self._close(conn)
+                # the client is done sending: answer a request it completed (then close),
+                # close at once otherwise
+                if not conn.busy and conn.inbuf:
+                    self._watch(conn, 0)
+                    conn.half_closed = True
+                    self._next_request(conn)
+                    if not conn.busy:
+                        self._close(conn)
+                else:
+                    self._close(conn)
                 return
             if not conn.inbuf and not conn.busy and conn.served:
                 # the first byte of a keep-alive connection's next request: its deadline
@@ -849,8 +861,8 @@ class _Reactor:
         if host is None and version == "HTTP/1.1":
             raise _BadRequest(400, "Host header needed")
         connection = dict.get(headers, "connection", "").lower()
-        conn.keep = ("close" not in connection if version == "HTTP/1.1"
-                     else "keep-alive" in connection)
+        conn.keep = not conn.half_closed and (
+            "close" not in connection if version == "HTTP/1.1" else "keep-alive" in connection)
         return Request(method, target, version, headers, body, conn.addr,
                        (host or "").lower())
 
@@ -948,6 +960,12 @@ class HmiServer:
             listener, self.ctx, lambda req: handle(self.ctx, req),
             max_clients=self.cfg.max_clients, per_client=self.cfg.max_connections_per_client,
             workers=self.cfg.worker_threads, keep_alive_s=self.cfg.keep_alive_s, tls=tls)
+        # Under load the connection thread always has work, and a thread waiting for the
+        # interpreter lock (the control loop, back from a Modbus read) gets it only when
+        # the holder is asked to drop it: after the switch interval, 5 ms by default, and
+        # a tick waits for it after each of its reads. 0.5 ms bounds that wait; it costs
+        # nothing while nobody waits (no drop request is made then).
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._serve, name="hmi-connections",
                                         daemon=True)
         self._thread.start()
