@@ -220,7 +220,10 @@ def arm_watchdogs(io: Any, store: Any, now: float) -> list[Any]:
     reports = io.arm_watchdog()
     failed = [r for r in reports if r.status == "failed"]
     for r in reports:
-        (log.error if r.status == "failed" else log.info)("I/O watchdog: %s", r.to_dict())
+        # one readable line: the manual's note (r.detail after "; ") is for `io verify`
+        what = r.detail if r.status == "failed" else r.detail.split("; ", 1)[0]
+        (log.error if r.status == "failed" else log.info)(
+            "I/O watchdog %s (%s): %s, %s", r.device, r.profile, r.status, what)
     if failed:
         store.raise_alarm(WATCHDOG_ALARM, "; ".join(f"{r.device}: {r.detail}" for r in failed),
                           now, {"devices": [r.device for r in failed]})

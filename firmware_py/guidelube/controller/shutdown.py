@@ -60,6 +60,15 @@ class Shutdown:
                 errors.append(f"{name}: {type(exc).__name__}: {exc}")
                 log.error("shutdown handler %s failed: %s", name, exc)
         self.errors = errors
+        # one line for every stop (a SIGTERM from systemd included), at the priority it has
+        steps = ", ".join(n for n, _ in [*self._outputs, *reversed(self._others)])
+        if errors:
+            log.warning("stopped (%s) with %d failed shutdown step(s); ran: %s", self.reason,
+                        len(errors), steps or "nothing")
+        else:
+            log.info("stopped (%s): %s off first, then %s", self.reason,
+                     ", ".join(n for n, _ in self._outputs) or "no output",
+                     ", ".join(n for n, _ in reversed(self._others)) or "nothing else")
         return errors
 
     @property

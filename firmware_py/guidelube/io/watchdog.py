@@ -90,6 +90,7 @@ class ModuleWatchdog:
         self._log = log_once
         self.trigger_value = 0  # the last value written to the trigger register
         self.was_armed = False
+        self.found_expired = False  # arm() found it run out (a previous run's stop)
         self.status: WatchdogStatus | None = None
 
     @property
@@ -128,6 +129,10 @@ class ModuleWatchdog:
             detail = f"already running with timeout {units * spec.timeout_unit_s:g} s (read back)"
         else:
             detail = f"timeout {units * spec.timeout_unit_s:g} s set and read back"
+        if self.found_expired:
+            detail = ("had run out after the last stop (expected), cleared, "
+                      + detail)
+            self.found_expired = False
         return WatchdogReport(self.device, self.profile, "armed", f"{detail}; {spec.note}")
 
     def _arm_locked(self, spec: WatchdogSpec, units: int) -> tuple[str, bool]:
@@ -140,6 +145,9 @@ class ModuleWatchdog:
             # running watchdog refuses a new time or mask; a new trigger value keeps it
             problem = self._trigger_locked(spec)
             return problem, True
+        if status == spec.status_expired_value and spec.status_expired_value is not None:
+            # run out since the box last fed it: what a stop leaves behind, not a fault
+            self.found_expired = True
         if status not in (None, 0) and spec.clear is not None:
             c = spec.clear
             problem = self._write(c.address, c.value, verify=False)
