@@ -129,7 +129,8 @@ def test_low_level_alarm_is_published_as_an_alarm_event(rig):
     ctl, sim, sub, _ = rig
     _run(ctl, 5)
     sim.inject("low-level")
-    ctl._last_telemetry = ctl.clock.time()  # no telemetry period ends within the debounce
+    # no telemetry period ends within the debounce
+    ctl.publisher.last_telemetry = ctl.clock.time()
     for _ in range(4):  # the debounce (3 polls): step until the alarm is raised
         ctl.step()
         ctl.clock.advance(ctl.cfg.controller.poll_period_s)
@@ -137,7 +138,7 @@ def test_low_level_alarm_is_published_as_an_alarm_event(rig):
             break
     # the retained state (Home Assistant's alarm sensors read it) names the alarm in the
     # same tick it was raised, not at the next telemetry period
-    assert "low_level" in ctl._last_state_doc["alarms"]
+    assert "low_level" in ctl.publisher.last_state_doc["alarms"]
     _run_until(ctl, sub, lambda ms: any(
         m.topic.endswith("event/alarm") and m.json()["code"] == "low_level" for m in ms))
     alarm = [m.json() for m in sub.on("event/alarm") if m.json()["code"] == "low_level"][0]

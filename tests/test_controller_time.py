@@ -131,6 +131,7 @@ def test_alarm_output_named_as_the_pump_relay_never_switches_the_pump(loop_rig):
     r.ctl.sig = signals
     r.ctl.cfg = r.cfg.model_copy(update={"controller": ControllerConfig.model_construct(
         **(dict(ctl_cfg) | {"signals": signals}))})
+    r.ctl.alarm_output.signal = signals.alarm_output  # the output part drives this name
     r.io.values["low_level"] = True  # an alarm: the alarm path would want its output ON
     r.run_for(40)  # the first cycle pumps and ends; then the pause
     assert "low_level" in r.store.active_codes()

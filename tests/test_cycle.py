@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from guidelube.config.control import ControlConfig
 from guidelube.core.control_law import Decision, decide, oil_ml
-from guidelube.core.cycle import CycleState, LubricationCycle, Phase
+from guidelube.core.cycle import CycleState, LubricationCycle, Phase, Transition
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 CONTROL = ControlConfig()
+
+
+def tick(c: LubricationCycle, now: float, decide: Callable[[], Decision | None]) -> list[Transition]:
+    """One tick as the controller runs it: time passes, then a decision is asked for only
+    when a cycle is due and not in fallback, and the cycle starts with it."""
+    out = c.advance(now)
+    started = c.start(now, decide() if c.wants_decision else None)
+    return out + ([started] if started is not None else [])
 
 
 def smart(pri_s: float = 24.0) -> Decision:
@@ -18,15 +28,15 @@ def smart(pri_s: float = 24.0) -> Decision:
 
 def test_cycle_runs_pump_for_pri_then_pauses_then_repeats():
     c = LubricationCycle(CONTROL)
-    started = c.tick(0.0, smart)
+    started = tick(c, 0.0, smart)
     assert [t.kind for t in started] == ["cycle_started"] and c.pump_on
-    assert c.tick(23.9, smart) == [] and c.pump_on
-    done = c.tick(24.0, smart)
+    assert tick(c, 23.9, smart) == [] and c.pump_on
+    done = tick(c, 24.0, smart)
     assert [t.kind for t in done] == ["cycle_completed"]
     assert done[0].on_s == 24.0 and done[0].oil_ml == 43.2
     assert not c.pump_on and c.state.phase is Phase.PAUSING and c.state.until == 324.0
-    assert c.tick(323.0, smart) == []
-    again = c.tick(324.0, smart)
+    assert tick(c, 323.0, smart) == []
+    again = tick(c, 324.0, smart)
     assert [t.kind for t in again] == ["cycle_started"] and again[0].cycle_no == 2
 
 
@@ -39,83 +49,83 @@ def test_decision_is_taken_only_at_cycle_start():
 
     c = LubricationCycle(CONTROL)
     for now in range(0, 324):
-        c.tick(float(now), counting)
+        tick(c, float(now), counting)
     assert len(calls) == 1
 
 
 def test_fallback_uses_the_makers_timer_from_the_next_cycle():
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
+    tick(c, 0.0, smart)
     c.set_fallback("z_current stale")
     assert c.state.decision.mode == "smart"  # the running cycle is not changed
-    c.tick(24.0, smart)
-    started = c.tick(324.0, smart)
+    tick(c, 24.0, smart)
+    started = tick(c, 324.0, smart)
     assert started[0].decision.mode == "ordinary" and started[0].decision.pri_s == 30.0
-    c.tick(354.0, smart)
+    tick(c, 354.0, smart)
     assert c.state.until == 354.0 + 300.0
     c.set_fallback(None)
-    assert c.tick(654.0, smart)[0].decision.mode == "smart"
+    assert tick(c, 654.0, smart)[0].decision.mode == "smart"
 
 
 def test_fault_mid_cycle_stops_the_pump_and_counts_only_delivered_oil():
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
+    tick(c, 0.0, smart)
     out = c.fault(10.0, "pressure not reached")
     assert [t.kind for t in out] == ["cycle_aborted", "fault"]
     assert out[0].on_s == 10.0 and out[0].oil_ml == 18.0
-    assert not c.pump_on and c.tick(500.0, smart) == []
+    assert not c.pump_on and tick(c, 500.0, smart) == []
     assert [t.kind for t in c.clear_fault(600.0)] == ["fault_cleared"]
-    assert c.tick(600.0, smart)[0].kind == "cycle_started"
+    assert tick(c, 600.0, smart)[0].kind == "cycle_started"
 
 
 def test_a_decision_longer_than_the_largest_interval_is_clamped():
     c = LubricationCycle(CONTROL)
-    out = c.tick(0.0, lambda: smart(900.0))
+    out = tick(c, 0.0, lambda: smart(900.0))
     assert out[0].decision.pri_s == CONTROL.max_pri_s == 30.0
     assert c.state.until == 30.0
 
 
 def test_skipped_cycle_stays_idle_and_asks_again():
     c = LubricationCycle(CONTROL)
-    assert c.tick(0.0, lambda: None) == []
+    assert tick(c, 0.0, lambda: None) == []
     assert c.state.phase is Phase.IDLE
-    assert c.tick(1.0, smart)[0].kind == "cycle_started"
+    assert tick(c, 1.0, smart)[0].kind == "cycle_started"
 
 
 def test_restart_mid_pause_resumes_the_remaining_pause():
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
-    c.tick(24.0, smart)
+    tick(c, 0.0, smart)
+    tick(c, 24.0, smart)
     saved = c.state.to_dict(100.0)
     # restarted on the same boot 50 s later, on a monotonic clock that went on
     restored = LubricationCycle(CONTROL, CycleState.from_dict(saved, 150.0, 50.0))
     assert restored.state == c.state
-    assert restored.tick(200.0, smart) == [] and not restored.pump_on
-    assert restored.tick(324.0, smart)[0].cycle_no == 2
+    assert tick(restored, 200.0, smart) == [] and not restored.pump_on
+    assert tick(restored, 324.0, smart)[0].cycle_no == 2
 
 
 def test_restart_mid_pump_resumes_remaining_time_without_a_new_cycle():
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
+    tick(c, 0.0, smart)
     restored = LubricationCycle(CONTROL, CycleState.from_dict(c.state.to_dict(0.0), 0.0, 0.0))
-    assert restored.tick(10.0, smart) == [] and restored.pump_on
-    done = restored.tick(24.0, smart)
+    assert tick(restored, 10.0, smart) == [] and restored.pump_on
+    done = tick(restored, 24.0, smart)
     assert [t.kind for t in done] == ["cycle_completed"] and done[0].cycle_no == 1
 
 
 def test_restart_after_a_long_outage_starts_one_cycle_not_the_missed_ones():
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
+    tick(c, 0.0, smart)
     restored = LubricationCycle(CONTROL, CycleState.from_dict(c.state.to_dict(0.0), 10_000.0,
                                                               10_000.0))
-    out = restored.tick(10_000.0, smart)
+    out = tick(restored, 10_000.0, smart)
     assert [t.kind for t in out] == ["cycle_completed", "cycle_started"]
     assert out[1].cycle_no == 2 and restored.state.until == 10_024.0
 
 
 def test_saved_state_holds_remaining_and_elapsed_seconds_never_a_deadline():
     c = LubricationCycle(CONTROL)
-    c.tick(5_000.0, smart)
+    tick(c, 5_000.0, smart)
     saved = c.state.to_dict(5_010.0)
     assert "until" not in saved and "since" not in saved
     assert saved["remaining_s"] == 14.0 and saved["elapsed_s"] == 10.0
@@ -126,19 +136,19 @@ def test_restart_on_another_boot_pumps_what_was_left_and_ends_a_pause_at_once():
     how long the box was down is unknown. The pump phase gets what was left of it; a pause
     is over (lubricate now rather than leave the guideway dry for an unknown time)."""
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
+    tick(c, 0.0, smart)
     pumping = CycleState.from_dict(c.state.to_dict(10.0), 3.0, None)
     assert pumping.phase is Phase.PUMPING and pumping.until == 3.0 + 14.0
-    c.tick(24.0, smart)
+    tick(c, 24.0, smart)
     pausing = LubricationCycle(CONTROL, CycleState.from_dict(c.state.to_dict(30.0), 3.0, None))
-    out = pausing.tick(3.0, smart)
+    out = tick(pausing, 3.0, smart)
     assert [t.kind for t in out] == ["cycle_started"] and out[0].cycle_no == 2
 
 
 def test_stored_remaining_time_is_clamped_to_the_phase_and_garbage_refused():
     c = LubricationCycle(CONTROL)
-    c.tick(0.0, smart)
-    c.tick(24.0, smart)
+    tick(c, 0.0, smart)
+    tick(c, 24.0, smart)
     saved = c.state.to_dict(30.0) | {"remaining_s": 1e12}
     s = CycleState.from_dict(saved, 0.0, 0.0)
     assert s.until == 300.0  # never longer than the pause itself
@@ -188,7 +198,7 @@ def test_pump_is_never_on_longer_than_the_largest_interval_nor_started_in_a_paus
         elif action == "restore":
             c = LubricationCycle(CONTROL, CycleState.from_dict(c.state.to_dict(now), now, 0.0))
         else:
-            out = c.tick(now, lambda f=f, im=im: decide(f, im, 2.5))
+            out = tick(c, now, lambda f=f, im=im: decide(f, im, 2.5))
             for t in out:
                 if t.kind == "cycle_started":
                     # never during a pause that has not elapsed

@@ -190,20 +190,39 @@ class TrustSupervisor(Supervisor):
     fallback_reason: str | None = None
     _healthy_run: int = 0
 
+    def judge(self, problems: list[str]) -> TrustVerdict:
+        """The verdict on a decision's problems, without changing this rule's state (the
+        controller commits it when the decision is taken)."""
+        if problems:
+            reason = "; ".join(problems)
+            return TrustVerdict(reason, reason, 0)
+        if self.fallback_reason is None:
+            return TrustVerdict(None, None, self._healthy_run)
+        run = self._healthy_run + 1
+        if run >= self.healthy_to_return:
+            return TrustVerdict(None, None, 0)
+        return TrustVerdict(f"recovering ({run}/{self.healthy_to_return} healthy)",
+                            self.fallback_reason, run)
+
+    def commit(self, verdict: TrustVerdict) -> None:
+        self.fallback_reason = verdict.fallback_reason
+        self._healthy_run = verdict.healthy_run
+
     def on_decision(self, problems: list[str]) -> str | None:
         """At the start of a cycle: the fallback reason for this cycle, or None for smart."""
-        if problems:
-            self.fallback_reason = "; ".join(problems)
-            self._healthy_run = 0
-            return self.fallback_reason
-        if self.fallback_reason is None:
-            return None
-        self._healthy_run += 1
-        if self._healthy_run >= self.healthy_to_return:
-            self.fallback_reason = None
-            self._healthy_run = 0
-            return None
-        return f"recovering ({self._healthy_run}/{self.healthy_to_return} healthy)"
+        verdict = self.judge(problems)
+        self.commit(verdict)
+        return verdict.result
+
+
+@dataclass(frozen=True)
+class TrustVerdict:
+    """The trust rule's answer to one decision: `result` the fallback reason for this
+    cycle (None: smart), and the rule's state after it."""
+
+    result: str | None
+    fallback_reason: str | None
+    healthy_run: int
 
 
 # -- plausibility ---------------------------------------------------------------------

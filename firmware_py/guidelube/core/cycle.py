@@ -25,7 +25,6 @@ independently of this code.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Any, Literal
@@ -138,11 +137,6 @@ class Transition:
     detail: str = ""
 
 
-# decide() returns the decision for a new cycle, or None to skip starting one now (idle
-# machine); it is only called when a cycle is due.
-DecideFn = Callable[[], Decision | None]
-
-
 class LubricationCycle:
     def __init__(self, control: ControlConfig, state: CycleState | None = None) -> None:
         self.control = control
@@ -156,15 +150,25 @@ class LubricationCycle:
     def pump_on(self) -> bool:
         return self._state.phase is Phase.PUMPING
 
+    @property
+    def due(self) -> bool:
+        """A cycle may start now (idle): `start` it with a decision, or ask again later."""
+        return self._state.phase is Phase.IDLE
+
+    @property
+    def wants_decision(self) -> bool:
+        """Due, and not in ordinary-mode fallback (which runs the maker's timer without
+        asking for a decision)."""
+        return self.due and not self._state.fallback_reason
+
     def next_event_at(self) -> float | None:
         """When the state will next change by itself (for a simulated clock to jump to)."""
         return self._state.until if self._state.phase in (Phase.PUMPING, Phase.PAUSING) else None
 
     # -- time ---------------------------------------------------------------------------
-    def tick(self, now: float, decide: DecideFn, *,
-             manual: bool = False) -> list[Transition]:
-        """`manual`: the decision is an operator's bounded manual cycle (lube-now): taken
-        even in fallback, and bounded by the caller (the pump's max_on_s), not the PRI."""
+    def advance(self, now: float) -> list[Transition]:
+        """Let time pass: a pump phase whose time is up completes, a pause whose time is up
+        ends (the cycle is then `due`)."""
         out: list[Transition] = []
         s = self._state
         if s.phase is Phase.PUMPING and s.until is not None and now >= s.until:
@@ -176,24 +180,35 @@ class LubricationCycle:
                 s, phase=Phase.PAUSING, since=s.until, until=s.until + s.decision.pause_s
             )
         if s.phase is Phase.PAUSING and s.until is not None and now >= s.until:
-            s = self._state = replace(s, phase=Phase.IDLE, since=s.until, until=None)
-        if s.phase is Phase.IDLE:
-            decision = ordinary_decision(self.control) if s.fallback_reason and not manual \
-                else decide()
-            if decision is None:  # skipped (idle machine): ask again at the next tick
-                return out
-            if not manual:
-                decision = self._bounded(decision)
-            self._state = replace(
-                s,
-                phase=Phase.PUMPING,
-                since=now,
-                until=now + decision.pri_s,
-                cycle_no=s.cycle_no + 1,
-                decision=decision,
-            )
-            out.append(Transition("cycle_started", now, s.cycle_no + 1, decision))
+            self._state = replace(s, phase=Phase.IDLE, since=s.until, until=None)
         return out
+
+    def start(self, now: float, decision: Decision | None, *,
+              manual: bool = False) -> Transition | None:
+        """Start the next cycle with `decision` when one is due; None when none starts
+        (not due, or no decision: an idle machine, asked again at the next tick).
+
+        In ordinary-mode fallback the maker's timer is used whatever `decision` says,
+        unless `manual`: an operator's bounded manual cycle (lube-now), taken even in
+        fallback and bounded by the caller (the pump's max_on_s), not the PRI."""
+        s = self._state
+        if s.phase is not Phase.IDLE:
+            return None
+        if s.fallback_reason and not manual:
+            decision = ordinary_decision(self.control)
+        if decision is None:
+            return None
+        if not manual:
+            decision = self._bounded(decision)
+        self._state = replace(
+            s,
+            phase=Phase.PUMPING,
+            since=now,
+            until=now + decision.pri_s,
+            cycle_no=s.cycle_no + 1,
+            decision=decision,
+        )
+        return Transition("cycle_started", now, s.cycle_no + 1, decision)
 
     def _bounded(self, decision: Decision) -> Decision:
         limit = self.control.max_pri_s

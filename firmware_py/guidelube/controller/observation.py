@@ -1,0 +1,72 @@
+"""What the controller makes of each poll about the machine itself: the currents, whether
+it moves, its cutting windows and the IM they measured, and the cutting conditions last
+read complete.
+
+`MachineObserver` owns the cutting tracker, each axis's IM (with the conditions it was
+measured under) and the last complete conditions; it reads the tick's `SignalView` and
+returns an `Observed` value for the controller to hand on (the idle rule, the records).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from guidelube.config import Config
+from guidelube.controller.cutting import CuttingTracker, CutWindow
+from guidelube.controller.decider import Conditions, conditions_key, cutting_conditions
+from guidelube.signals import SignalView
+
+
+@dataclass(frozen=True)
+class Observed:
+    z_current_a: float | None
+    x_current_a: float | None
+    spindle_current_a: float | None
+    # from the Z current; when it is unreadable, from the PLC's cutting bit if that reads
+    # good (a trusted independent signal); else None: unknown, and unknown is never idle
+    moving: bool | None
+    window: CutWindow | None  # a cutting window that closed at this poll
+
+
+class MachineObserver:
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        cut = cfg.cutting
+        self.cutting = CuttingTracker(cut.detect_current_a, cut.detect_min_s, cut.spike_max_s)
+        # per axis: (IM, the conditions it was measured under)
+        self.im: dict[str, tuple[float, tuple[float, ...]]] = {}
+        # the cutting conditions last read complete (the PLC's, while the spindle ran)
+        self.last_conditions: Conditions | None = None
+
+    def observe(self, view: SignalView, mono: float) -> Observed:
+        sig = self.cfg.controller.signals
+        z = view.value(sig.z_current)
+        x = view.value(sig.x_current)
+        spindle = view.value(sig.spindle_current)
+        plc = view.flag(sig.plc_cutting) if sig.plc_cutting else None
+        window = self.cutting.update(
+            mono, z, plc_cutting=plc, x_current_a=x, spindle_current_a=spindle
+        )
+        moving: bool | None
+        if z is not None:
+            moving = self.cutting.cutting or z >= self.cfg.cutting.motion_current_a
+        else:
+            moving = plc
+        return Observed(z, x, spindle, moving, window)
+
+    def conditions(self, view: SignalView, job: Mapping[str, float] | None) -> Conditions:
+        """This tick's cutting conditions (decider.cutting_conditions)."""
+        return cutting_conditions(self.cfg, view, job)
+
+    def remember(self, cond: Conditions) -> None:
+        """Keep the conditions when they are complete (for a spindle that stops)."""
+        if all(v is not None for v in cond.values()):
+            self.last_conditions = dict(cond)
+
+    def on_cut(self, w: CutWindow, cond: Conditions) -> None:
+        """The window's IM, per axis, under the conditions it was cut with."""
+        key = conditions_key(cond)
+        self.im["z"] = (w.im_a, key)
+        if w.x_current_a is not None:
+            self.im["x"] = (w.x_current_a, key)

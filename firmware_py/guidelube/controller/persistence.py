@@ -1,0 +1,177 @@
+"""What survives a restart of the controller: the cycle state, each supervisor's own part,
+the fault's cause, the job and the mode, stored with the state database's cycle state.
+
+`CyclePersistence` owns the stored format (STATE_FORMAT) and its reading back: durations
+as seconds remaining or elapsed with the boot identity and the monotonic reading they were
+taken at, never wall-clock deadlines (docs/controller.md, "Time"). It restores the
+supervisors through their own `restore` and hands the rest back as a `Restored` value.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from typing import Any
+
+from guidelube.clock import Clock
+from guidelube.config import Config
+from guidelube.controller.models import ModelSet
+from guidelube.controller.supervisors import Supervisors
+from guidelube.core.cycle import CycleState, Phase, upgrade_wall_deadlines
+from guidelube.state import CycleEnd, StateStore, local_day
+
+log = logging.getLogger(__name__)
+
+# 2: durations as remaining/elapsed seconds with the boot identity (1: wall deadlines)
+STATE_FORMAT = 2
+
+
+@dataclass(frozen=True)
+class Restored:
+    """What the stored state gives back to the controller (the supervisors are restored
+    in place). `cycle` None: nothing usable was stored, a new cycle starts."""
+
+    cycle: CycleState | None = None
+    fault_cause: str | None = None
+    job: dict[str, float] | None = None
+
+
+class CyclePersistence:
+    """Saves and restores the controller's state across a restart."""
+
+    def __init__(self, cfg: Config, clock: Clock, store: StateStore,
+                 supervisors: Supervisors) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.store = store
+        self.supervisors = supervisors
+
+    def state_dict(self, cycle: CycleState, *, fault_cause: str | None,
+                   job: dict[str, float] | None, mode: str) -> dict[str, Any]:
+        """What survives a restart, as of now: `cycle` is the cycle state to store (a
+        cycle the machine has started but not yet recorded is not stored)."""
+        mono = self.clock.monotonic()
+        idle = self.supervisors.idle
+        last = idle.last_lube_at
+        state: dict[str, Any] = {
+            "format": STATE_FORMAT, "boot_id": self.clock.boot_id(), "monotonic": mono,
+            "cycle": cycle.to_dict(mono),
+            "idle": {"last_lube_ago_s": None if last is None else max(0.0, mono - last),
+                     "moved_since_lube": idle.moved_since_lube},
+        }
+        for rule in self.supervisors.rules:  # each rule's own part, under its name
+            saved = rule.saved()
+            if saved is not None:
+                state[rule.name] = saved
+        state.update(fault_cause=fault_cause, job=job, mode=mode)
+        return state
+
+    def _elapsed_since_save(self, data: Mapping[str, Any], mono: float) -> float | None:
+        """Monotonic seconds since the state was saved: known on the same boot only (the
+        monotonic clock goes on across a restart of the process, not of the box)."""
+        boot, saved = data.get("boot_id"), data.get("monotonic")
+        if (not boot or boot != self.clock.boot_id() or isinstance(saved, bool)
+                or not isinstance(saved, int | float) or not mono >= saved):
+            return None
+        return mono - float(saved)
+
+    def _last_lube_mono(self, now: float, mono: float) -> float | None:
+        """The last lubrication as a monotonic reading, from its wall stamp (a state saved
+        before the idle supervisor kept its own): never in the future."""
+        end = self.store.last_lube_end()
+        return None if end is None else mono - max(0.0, now - end)
+
+    def restore(self, now: float) -> Restored:
+        mono = self.clock.monotonic()
+        idle = self.supervisors.idle
+        data = self.store.load_cycle_state()
+        if not data:
+            idle.last_lube_at = self._last_lube_mono(now, mono)
+            if self.cfg.supervision.lube_at_power_on:
+                idle.force_next = "power-on lubrication"
+            return Restored()
+        elapsed: float | None
+        try:
+            fmt = data.get("format")
+            if fmt == 1:  # wall deadlines, read once through the wall clock, clamped
+                cycle, elapsed = upgrade_wall_deadlines(data["cycle"], now), 0.0
+            elif fmt == STATE_FORMAT:
+                cycle, elapsed = data["cycle"], self._elapsed_since_save(data, mono)
+            else:
+                raise ValueError(f"state format {fmt!r}")
+            state = CycleState.from_dict(cycle, mono, elapsed)
+        except (KeyError, ValueError, TypeError) as exc:
+            self.store.raise_alarm("state_reset", f"stored cycle state unusable ({exc}); "
+                                   "starting a new cycle", now)
+            return Restored()
+        if elapsed is None:
+            log.info("stored state from another boot (%s): how long the box was down is "
+                     "unknown; a pump phase gets what was left, a pause is over",
+                     data.get("boot_id") or "unknown")
+        fault_cause = data.get("fault_cause")
+        for rule in self.supervisors.rules:
+            saved = data.get(rule.name)
+            rule.restore(saved if isinstance(saved, dict) else None, fault_cause)
+        job = data.get("job")
+        if state.phase is Phase.PUMPING and self.store.open_cycle() is None:
+            # the cycle row was closed but the state not (cannot happen: same transaction);
+            # treat the pump phase as over rather than pump it twice
+            state = replace(state, phase=Phase.PAUSING, since=state.until)
+        if self.cfg.supervision.lube_at_power_on and state.phase is Phase.PAUSING:
+            state = replace(state, phase=Phase.IDLE, since=mono, until=None)
+            idle.force_next = "power-on lubrication"
+        saved_idle = data.get("idle") if isinstance(data.get("idle"), dict) else None
+        if saved_idle is not None and fmt == STATE_FORMAT:
+            ago = saved_idle.get("last_lube_ago_s")
+            idle.last_lube_at = (
+                mono - elapsed - max(0.0, float(ago))
+                if elapsed is not None and isinstance(ago, int | float) else None)
+            idle.moved_since_lube = bool(saved_idle.get("moved_since_lube", False))
+        else:
+            idle.last_lube_at = self._last_lube_mono(now, mono)
+        return Restored(state, fault_cause, dict(job) if isinstance(job, dict) else None)
+
+    def repair_open_cycles(self, now: float, state: CycleState,
+                           snapshot: Callable[[], dict[str, Any]]) -> None:
+        """A cycle row left 'pumping' that the stored state does not continue cannot be
+        resumed: close it with no oil, and say so (a bug or a damaged file, never normal).
+        `snapshot`: the state to commit with each repair (the controller's, as of now)."""
+        keep = state.cycle_no if state.phase is Phase.PUMPING else None
+        for c in self.store.cycles(limit=1000):
+            if c["status"] == "pumping" and c["cycle_no"] != keep:
+                self.store.end_cycle(
+                    CycleEnd(c["cycle_no"], now, "aborted", 0.0, 0.0, c["mode"], c["level"],
+                             local_day(c["started_at"])), snapshot())
+                self.store.raise_alarm("cycle_record_repaired",
+                                       f"cycle {c['cycle_no']} left open: closed with no oil",
+                                       now)
+
+    def started(self, now: float, models: ModelSet) -> None:
+        """At start, after the restore: old records pruned, the models in use recorded,
+        and each model that failed to load alarmed."""
+        # retention counts back from the newest record when the wall clock is ahead of it: a
+        # box that boots with a clock years ahead must not delete every record it has
+        newest = self.store.last_lube_end()
+        self.store.prune(min(now, newest if newest is not None else now)
+                         - self.cfg.state.keep_cycles_days * 86_400.0)
+        for slot, v in models.versions().items():
+            if "identity" in v:
+                self.store.set_model(slot, v["source"], v["identity"], v.get("name"), now)
+        for slot, err in models.errors.items():
+            self.store.raise_alarm("model_invalid", f"{slot}: {err}", now)
+
+    def check_storage(self, now: float) -> None:
+        """A state database that cannot be written (a full disk) never stops the loop: the
+        store keeps the changes in memory and writes them when it works again (the oil of a
+        cycle that pumped is recorded then); meanwhile `storage_error` is raised (it drives
+        the alarm output) and the cycles run on the maker's timer."""
+        store = self.store
+        if store.write_error is None and not store.pending_writes:
+            return
+        if store.flush():
+            store.clear_alarm("storage_error", now)
+            return
+        store.raise_alarm("storage_error", f"state database writes failing ({store.write_error})"
+                          f": {store.pending_writes} changes kept in memory until it works "
+                          "again; lubricating on the maker's timer", now)
