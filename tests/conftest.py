@@ -14,6 +14,10 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# scripts/property-seeds: each seed's draw alone, without the examples saved by earlier runs
+settings.register_profile("no-database", database=None)
 
 REPO = Path(__file__).resolve().parent.parent
 SOURCE_DATA = REPO / "tools" / "guidelube_tools" / "sim" / "data"

@@ -368,6 +368,25 @@ def _outputs(model: FisModel, X: np.ndarray) -> list[object]:
     return out
 
 
+def _rounding_bound(model: FisModel, X: np.ndarray) -> np.ndarray:
+    """Per row, how far two correct evaluations of the model may differ by rounding alone:
+    a few ulps (4 per term summed) of the largest rule output's terms |c0| + sum |c_j x_j|
+    at the row clamped to the ranges. The output is a weighted average of the rule
+    outputs; summed in another order (a grid against a rule list) it differs by that."""
+    lo = np.array([i.range[0] for i in model.inputs])
+    hi = np.array([i.range[1] for i in model.inputs])
+    xs = np.abs(np.clip(X, lo, hi))
+    coefs = np.abs(np.array(
+        model.rules.consequents if isinstance(model.rules, GridRules)
+        else [r.consequent for r in model.rules]))
+    if model.order == 1:
+        scale = (xs @ coefs[:, :-1].T + coefs[:, -1]).max(axis=1)
+    else:
+        scale = np.full(len(X), coefs.max())
+    terms = 4 * (model.n_rules + len(model.inputs) + 4)
+    return terms * np.finfo(float).eps * scale
+
+
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=random_models(), seed=st.integers(0, 2**16))
 def test_any_valid_model_round_trips_through_json_and_fis(data: dict, seed: int) -> None:
@@ -387,7 +406,17 @@ def test_any_valid_model_round_trips_through_json_and_fis(data: dict, seed: int)
     X = np.random.default_rng(seed).uniform(
         lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo), size=(40, len(lo))
     )
-    assert _outputs(from_fis, X) == _outputs(model, X)
+    # The .fis text carries every number exactly (shortest round-trip repr, checked equal
+    # above), but not the evaluator's order of summation: a rule list in genfis1's order
+    # reads back as a grid, which sums the same products another way. So the outputs
+    # agree to a few ulps of their terms, not bit for bit; where no rule fires, both say so.
+    got, want = _outputs(from_fis, X), _outputs(model, X)
+    bound = _rounding_bound(model, X)
+    for k, (a, b) in enumerate(zip(got, want, strict=True)):
+        if isinstance(a, str) or isinstance(b, str):
+            assert a == b, (k, X[k], a, b)
+        else:
+            assert abs(a - b) <= bound[k], (k, X[k], a, b, bound[k])
 
 
 def test_matlab_style_names_with_hyphens_and_spaces_convert_and_round_trip() -> None:

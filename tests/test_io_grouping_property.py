@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from guidelube.clock import SimulatedClock
 from guidelube.config import parse_config
 from guidelube.io.adapter import ModbusIO
@@ -32,6 +33,7 @@ signal_st = st.one_of(
 )
 
 
+@pytest.mark.hypothesis  # its @given is inside (one server for all examples): for -m hypothesis
 def test_grouped_reads_equal_single_reads_for_any_layout():
     dev = ServedDevice()
     with ModbusTestServer({1: dev}) as srv:
