@@ -75,7 +75,8 @@ class RawPublisher:
     def __init__(self, port: int, client_id: str, window: int = 2000) -> None:
         self.sock = socket.create_connection(("127.0.0.1", port))
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        body = _str(b"MQTT") + bytes([4, 0x02]) + struct.pack("!H", 60) + _str(client_id.encode())
+        # keep-alive 0: the publisher waits in silence while the recorders catch up
+        body = _str(b"MQTT") + bytes([4, 0x02]) + struct.pack("!H", 0) + _str(client_id.encode())
         self.sock.sendall(b"\x10" + _varlen(len(body)) + body)
         ack = self._read(4)
         assert ack[0] == 0x20 and ack[3] == 0, f"CONNACK {ack!r}"

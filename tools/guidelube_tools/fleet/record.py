@@ -72,10 +72,9 @@ def parse_message(topic: str, payload: bytes, received_at: float,
     try:
         body = json.loads(payload)
         # what PostgreSQL cannot store (NUL, a lone surrogate) would refuse the whole batch
-        # again at every redelivery: such a message is ignored here
-        dumped = json.dumps(body, ensure_ascii=False)
-        dumped.encode("utf-8")
-        if "\\u0000" in dumped:
+        # again at every redelivery: such a message is ignored here. Both can only come as
+        # escapes (JSON has no raw control characters), so most messages skip the check.
+        if b"\\u" in payload and _unstorable(body):
             return None
     except (ValueError, UnicodeError, RecursionError):
         return None
@@ -118,6 +117,13 @@ def _mode(kind: str, body: dict[str, Any]) -> Any:
     if kind == "lube" and body.get("run_mode") == "shadow":
         return "shadow"
     return body.get("mode")
+
+
+def _unstorable(body: Any) -> bool:
+    try:
+        return "\\u0000" in json.dumps(body, ensure_ascii=False).encode("utf-8").decode()
+    except UnicodeError:
+        return True
 
 
 MAX_AMOUNT = 1e9  # ml or s: far above any real pump cycle, far below the rollup's integers

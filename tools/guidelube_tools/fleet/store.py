@@ -241,17 +241,24 @@ PG_ROLLUP_ADD = (
     " cycles_no_baseline = d.cycles_no_baseline + excluded.cycles_no_baseline"
 )
 
-_UNNEST_EVENTS = (
-    "SELECT * FROM unnest(%b::timestamptz[], %b::text[], %b::text[], %b::text[], %b::text[],"
-    " %b::bigint[], %b::text[], %b::smallint[], %b::float8[], %b::float8[], %b::float8[],"
-    " %b::jsonb[], %b::timestamptz[]) AS b(time, event_id, site, machine, kind, seq, mode,"
-    " level, oil_ml, baseline_ml, run_s, payload, received_at)"
-)
 # One statement: the events really inserted (RETURNING skips the conflicts) feed the
 # rollup's upsert; the statement returns the new event ids.
+# A batch's events reach the server by binary COPY into a session's temporary table
+# (psycopg's C copy: half the client's time of array parameters), emptied at commit
+PG_BATCH_COLUMNS = ("time, event_id, site, machine, kind, seq, mode, level, oil_ml,"
+                    " baseline_ml, run_s, payload, received_at")
+PG_BATCH_TYPES = ["timestamptz", "text", "text", "text", "text", "int8", "text", "int2",
+                  "float8", "float8", "float8", "jsonb", "timestamptz"]
+PG_BATCH_TABLE = (
+    "CREATE TEMPORARY TABLE IF NOT EXISTS guidelube_batch (time timestamptz, event_id text,"
+    " site text, machine text, kind text, seq int8, mode text, level int2, oil_ml float8,"
+    " baseline_ml float8, run_s float8, payload jsonb, received_at timestamptz)"
+    " ON COMMIT DELETE ROWS"
+)
 PG_WRITE_EVENTS = (
     "WITH ins AS (INSERT INTO guidelube_events (time, event_id, site, machine, kind, seq,"
-    " mode, level, oil_ml, baseline_ml, run_s, payload, received_at) " + _UNNEST_EVENTS +
+    " mode, level, oil_ml, baseline_ml, run_s, payload, received_at) SELECT "
+    + PG_BATCH_COLUMNS + " FROM guidelube_batch"
     " ON CONFLICT DO NOTHING RETURNING event_id, time, site, machine, kind, mode, oil_ml,"
     " baseline_ml, run_s),"
     " up AS (INSERT INTO guidelube_oil_daily AS d (" + ROLLUP_COLUMNS + ")"
@@ -310,6 +317,7 @@ class PostgresStore(Store):
         self._psycopg = psycopg
         self.url = url
         self._months: set[tuple[str, date]] = set()
+        self._batch_table = False
         try:
             self.conn = psycopg.connect(url, connect_timeout=5)
         except psycopg.Error as exc:
@@ -505,6 +513,10 @@ class PostgresStore(Store):
         if every_s > 0:
             self._ensure_partitions("guidelube_state",
                                     [_bucket(s.time, every_s) for s in states])
+        if batch.events and not self._batch_table:
+            # outside the batch's transaction: a refused batch must not take it along
+            self.conn.execute(PG_BATCH_TABLE)
+            self._batch_table = True
         for attempt in (1, 2):
             try:
                 with self.conn.transaction():
@@ -521,14 +533,17 @@ class PostgresStore(Store):
         new: list[str] = []
         ev = sorted({e.event_id: e for e in batch.events}.values(), key=lambda e: e.event_id)
         if ev:
-            cur = self.conn.execute(PG_WRITE_EVENTS, binary=True, params=(
-                [datetime.fromtimestamp(e.time, UTC) for e in ev], [e.event_id for e in ev],
-                [e.site for e in ev], [e.machine for e in ev], [e.kind for e in ev],
-                [e.seq for e in ev], [e.mode for e in ev], [e.level for e in ev],
-                [e.oil_ml for e in ev], [e.baseline_ml for e in ev], [e.run_s for e in ev],
-                [Jsonb(e.payload) if e.payload is not None else None for e in ev],
-                [datetime.fromtimestamp(e.received_at, UTC) for e in ev],
-            ))
+            cur = self.conn.cursor()
+            with cur.copy(f"COPY guidelube_batch ({PG_BATCH_COLUMNS}) FROM STDIN"
+                          " (FORMAT BINARY)") as copy:
+                copy.set_types(PG_BATCH_TYPES)
+                for e in ev:
+                    copy.write_row((
+                        datetime.fromtimestamp(e.time, UTC), e.event_id, e.site, e.machine,
+                        e.kind, e.seq, e.mode, e.level, e.oil_ml, e.baseline_ml, e.run_s,
+                        Jsonb(e.payload) if e.payload is not None else None,
+                        datetime.fromtimestamp(e.received_at, UTC)))
+            cur.execute(PG_WRITE_EVENTS, binary=True)
             new = [str(r[0]) for r in cur.fetchall()]
         tele_n = 0
         if tele:
