@@ -313,9 +313,43 @@ def _box_main(argv: list[str]) -> int:
     return 0
 
 
+def _box_forker_main(argv: list[str]) -> int:
+    """The box harness as a fork server, for the tests that kill it many times: imports once,
+    then for each `fork FIFO` line on stdin forks a child that runs _box_main(argv) with its
+    stdout on FIFO and answers the child's pid; `reap PID` waits for that child and answers
+    the signal that ended it (0 for an exit). Each child is a process of its own, killed -9
+    like any other, only without paying the interpreter's start-up and imports again."""
+    import sqlite3  # noqa: F401 (what _box_main imports, loaded before any fork)
+
+    from guidelube.config.mqtt import MqttConfig  # noqa: F401
+    from guidelube.mqtt.link import MqttLink  # noqa: F401
+    from guidelube.mqtt.outbox import create_schema, enqueue  # noqa: F401
+
+    for line in sys.stdin:
+        cmd, _, arg = line.strip().partition(" ")
+        if cmd == "fork":
+            sys.stdout.flush()
+            pid = os.fork()
+            if pid == 0:  # the child: the box, its stdout on the FIFO
+                try:
+                    fd = os.open(arg, os.O_WRONLY)
+                    os.dup2(fd, 1)
+                    os.close(fd)
+                    _box_main(argv)
+                finally:
+                    os._exit(0)
+            print(pid, flush=True)
+        elif cmd == "reap":
+            _, status = os.waitpid(int(arg), 0)
+            print(os.WTERMSIG(status) if os.WIFSIGNALED(status) else 0, flush=True)
+    return 0
+
+
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "box":
         sys.exit(_box_main(sys.argv[2:]))
+    if len(sys.argv) > 1 and sys.argv[1] == "box-forker":
+        sys.exit(_box_forker_main(sys.argv[2:]))
 
 
 # -- a box simulator: the link plus a small command handler built on the real rollout -----

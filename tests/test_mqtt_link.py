@@ -5,6 +5,7 @@ and kill -9 of a publishing box many times without losing an event."""
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
 import subprocess
@@ -236,34 +237,41 @@ def test_long_outage_hours_of_cycles_drain_in_order_without_gaps(tmp_path: Path)
 def test_kill_minus_9_during_publishing_50_times_loses_no_event(
     broker: Broker, tmp_path: Path
 ) -> None:
-    """Harness: the real outbox + link in a child process (tests/mqtt_helpers.py box)."""
+    """Harness: the real outbox + link in a child process (tests/mqtt_helpers.py box), 50
+    of them, each killed -9 while publishing; forked from one server that imported the
+    code once (box-forker), so the 50 processes cost forks, not 50 interpreter starts."""
     sub = Subscriber(broker.port, ["guidelube/v1/s1/mkill/event/lube"]).start()
     db = tmp_path / "o.db"
     durable: set[int] = set()
     rng = random.Random(7)
-    for _ in range(50):
-        args = [
-            sys.executable,
-            str(HELPERS),
-            "box",
-            str(broker.port),
-            str(db),
-            "mkill",
-            "400",
-            "0.002",
-        ]
-        with subprocess.Popen(args, stdout=subprocess.PIPE) as proc:
-            assert proc.stdout is not None
-            # kill it after a random number of committed events, while it is publishing
-            for _ in range(rng.randint(1, 12)):
-                line = proc.stdout.readline().strip()
-                if line.isdigit():
-                    durable.add(int(line))
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(10)
-            for line in proc.stdout.read().split():
-                if line.isdigit():
-                    durable.add(int(line))
+    args = [sys.executable, str(HELPERS), "box-forker", str(broker.port), str(db), "mkill",
+            "400", "0.002"]
+    with subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE) as server:
+        assert server.stdin is not None and server.stdout is not None
+
+        def ask(line: str) -> int:
+            assert server.stdin is not None and server.stdout is not None
+            server.stdin.write(line.encode() + b"\n")
+            server.stdin.flush()
+            return int(server.stdout.readline())
+
+        for k in range(50):
+            fifo = tmp_path / f"box{k}.out"
+            os.mkfifo(fifo)
+            pid = ask(f"fork {fifo}")
+            with fifo.open("rb") as out:
+                # kill it after a random number of committed events, while it is publishing
+                for _ in range(rng.randint(1, 12)):
+                    line = out.readline().strip()
+                    if line.isdigit():
+                        durable.add(int(line))
+                os.kill(pid, signal.SIGKILL)
+                assert ask(f"reap {pid}") == signal.SIGKILL
+                for line in out.read().split():
+                    if line.isdigit():
+                        durable.add(int(line))
+        server.stdin.close()
+        assert server.wait(10) == 0
     # a last run drains whatever the killed ones left in the outbox
     link = new_link(cfg(broker.port), site="s1", machine="mkill", outbox_path=db)
     link.start()
