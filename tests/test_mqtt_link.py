@@ -234,6 +234,10 @@ def test_long_outage_hours_of_cycles_drain_in_order_without_gaps(tmp_path: Path)
         assert ids.setdefault(body["seq"], body["event_id"]) == body["event_id"]
 
 
+# 50 boxes killed in the default run, 500 in the opt-in soak (GUIDELUBE_LONG=1)
+BOX_KILLS = 500 if os.environ.get("GUIDELUBE_LONG") == "1" else 50
+
+
 def test_kill_minus_9_during_publishing_50_times_loses_no_event(
     broker: Broker, tmp_path: Path
 ) -> None:
@@ -255,7 +259,7 @@ def test_kill_minus_9_during_publishing_50_times_loses_no_event(
             server.stdin.flush()
             return int(server.stdout.readline())
 
-        for k in range(50):
+        for k in range(BOX_KILLS):
             fifo = tmp_path / f"box{k}.out"
             os.mkfifo(fifo)
             pid = ask(f"fork {fifo}")
@@ -285,7 +289,7 @@ def test_kill_minus_9_during_publishing_50_times_loses_no_event(
     for m in sub.messages:
         body = m.json()
         got.setdefault(body["seq"], []).append(body)
-    assert len(durable) >= 50
+    assert len(durable) >= BOX_KILLS
     assert durable <= set(got)  # no committed event lost
     assert sorted(got) == list(range(1, max(got) + 1))  # and no gap in what arrived
     for copies in got.values():

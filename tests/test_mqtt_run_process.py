@@ -37,7 +37,10 @@ from guidelube_tools.sim.server import SimServer  # noqa: E402
 
 SPEED = 20.0
 PAUSE_S = 20.0
-KILLS = int(os.environ.get("GUIDELUBE_TEST_KILLS", "50"))
+# 50 kills in the default run; GUIDELUBE_LONG=1 (the opt-in soak, benchmarks/soak_long.py)
+# makes it 250, GUIDELUBE_TEST_KILLS any number
+KILLS = int(os.environ.get("GUIDELUBE_TEST_KILLS",
+                           "250" if os.environ.get("GUIDELUBE_LONG") == "1" else "50"))
 BASE = "guidelube/v1/test/lathe-1"
 MODEL = (
     Path(__file__).resolve().parents[1]
