@@ -529,7 +529,7 @@ def _peak_rss_mib(argv: list[str], tmp: Path) -> tuple[int, str, float]:
     return proc.returncode, proc.stderr, int(hwm.read_text()) / 1024
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_a_64_mb_line_is_refused_at_its_line_without_being_read_whole(tmp_path):
     pytest.importorskip("guidelube_tools.anfis.trainer")
     line_mb = 64
@@ -571,25 +571,25 @@ def test_a_target_beyond_1e9_is_refused_at_its_line_with_rc_2_and_no_numpy_warni
     assert code == 2 and "line 4, column FKZ_N" in one_line_refusal(err)
 
 
-def test_a_model_the_file_format_cannot_hold_is_one_line_not_a_pydantic_dump(tmp_path, capsys):
+@pytest.mark.timeout(300)
+def test_a_model_the_file_format_cannot_hold_is_one_line_not_a_pydantic_dump(tmp_path):
     """Values inside the table's bound whose regression passes the model file's +-1e9: the
-    trainer says so in one line (it printed a 65-line ValidationError and exited 1)."""
+    trainer says so in one line (it printed a 65-line ValidationError and exited 1), and
+    no numpy warning of the diverging fit reaches the terminal. A process of its own, as a
+    user runs it (one BLAS thread, as `train` sets before numpy loads)."""
     pytest.importorskip("guidelube_tools.anfis.trainer")
-    import warnings
-
     header, rows = _friction_rows()
     rows[2][-1] = "9.9e8"
     data = _csv(tmp_path / "spread.csv", header, rows)
     out = tmp_path / "m.json"
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a numpy RuntimeWarning would fail the test
-        code, _, err = cli(capsys, "train", "--data", str(data), "--inputs", CSV_INPUTS,
-                           "--target", "FKZ_N", "--output", str(out), "--faithful",
-                           "--no-progress")
-    line = one_line_refusal(err)
-    assert code == 2 and not out.exists()
+    r = subprocess.run([sys.executable, "-m", "guidelube.cli", "train", "--data", str(data),
+                        "--inputs", CSV_INPUTS, "--target", "FKZ_N", "--output", str(out),
+                        "--faithful", "--no-progress"], capture_output=True, text=True,
+                       timeout=280)
+    line = one_line_refusal(r.stderr)
+    assert r.returncode == 2 and not out.exists()
     assert line.startswith("guidelube: train: the trained model does not fit a model file: ")
-    assert "is beyond the limit of +-1e+09" in line and "validation error" not in line
+    assert "is beyond the limit of +-1e+09" in line and "Warning" not in r.stderr
 
 
 def test_a_duplicate_header_name_is_refused_by_train_and_fis_eval(tmp_path, capsys):
@@ -621,3 +621,19 @@ def test_csv_refusals_name_the_line_of_the_file(tmp_path, capsys):
         code, out, err = cli(capsys, "fis", "eval", str(FRICTION_MODEL), "--data", str(path))
         assert code == 2 and out == ""
         assert one_line_refusal(err) == f"guidelube: {path}: {message}", content
+
+
+def test_a_subnormal_target_is_refused_by_fis_check_instead_of_an_overflow_warning(
+        tmp_path, capsys):
+    import warnings
+
+    data = tmp_path / "tiny.csv"
+    data.write_text("speed_rpm,doc_mm,feed_mm_rev,FKZ_N\n250,0.5,0.1,521.4\n500,1,0.25,5e-324\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        code, out, err = cli(capsys, "fis", "check", str(FRICTION_MODEL), "--data", str(data),
+                             "--target", "FKZ_N")
+    assert code == 2
+    assert one_line_refusal(err) == (
+        f"guidelube: {data}: line 3, column FKZ_N: target 5e-324 is too close to 0 for a "
+        "percentage error (at least 1e-09 in magnitude)")

@@ -391,6 +391,11 @@ def _print_data(data: dict[str, Any], unit: str) -> None:
               f"{lv['worst_too_low_by']}), too high {lv['too_high']}{margin}")
 
 
+# The smallest |target| a percentage error is taken against: errors are at most ~2e9
+# (values within +-1e9), so the quotient stays finite far beyond any real measurement.
+MIN_TARGET_ABS = 1e-9
+
+
 def read_xy(path: Path, columns: list[str], target: str) -> tuple[Any, Any]:
     """The model inputs (N x n) and the target column of a CSV, as float arrays; every
     value must be a finite number (guidelube.csvread) and every target non-zero (MAPE
@@ -407,6 +412,12 @@ def read_xy(path: Path, columns: list[str], target: str) -> tuple[Any, Any]:
                 raise DataFileError(
                     f"{path}: line {line}, column {target}: target 0 leaves the percentage "
                     "error undefined"
+                )
+            if abs(values[-1]) < MIN_TARGET_ABS:  # an error over it overflows to inf
+                raise DataFileError(
+                    f"{path}: line {line}, column {target}: target {values[-1]!r} is too "
+                    f"close to 0 for a percentage error (at least {MIN_TARGET_ABS:g} in "
+                    "magnitude)"
                 )
             xs.append(values[:-1])
             ys.append(values[-1])
