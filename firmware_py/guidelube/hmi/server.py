@@ -577,16 +577,18 @@ class _Reactor:
         self._stop = threading.Event()
         self.refused = 0
         self.evicted = 0
-        self._workers = [threading.Thread(target=self._work, name="hmi-worker", daemon=True)
-                         for _ in range(workers)]
+        # started when a job finds none idle, up to `workers`: a page used by one tablet
+        # runs one
+        self._max_workers = workers
+        self._workers: list[threading.Thread] = []
+        self._idle = 0
+        self._idle_lock = threading.Lock()
         listener.setblocking(False)
         self.sel.register(listener, selectors.EVENT_READ, None)
         self.sel.register(self._wake_r, selectors.EVENT_READ, None)
 
     # -- the thread ---------------------------------------------------------------------
     def run(self) -> None:
-        for t in self._workers:
-            t.start()
         next_sweep = 0.0
         while not self._stop.is_set():
             events = self.sel.select(0.1)
@@ -807,7 +809,7 @@ class _Reactor:
             self._respond(conn, self._answer(req))  # still watched for reading: no syscall
         else:
             self._watch(conn, 0)  # nothing read while it is worked on
-            self._jobs.put((conn, req))
+            self._submit(conn, req)
 
     def _parse(self, conn: _Conn) -> Request | None:
         buf = conn.inbuf
@@ -876,15 +878,30 @@ class _Reactor:
             return Response(500, [("Content-Type", "application/json")],
                             b'{"ok": false, "error": "internal error"}')
 
+    def _submit(self, conn: _Conn, req: Request) -> None:
+        self._jobs.put((conn, req))
+        with self._idle_lock:
+            grow = self._idle == 0 and len(self._workers) < self._max_workers
+            if grow:
+                self._idle += 1  # counted idle until it takes its first job
+        if grow:
+            t = threading.Thread(target=self._work, name="hmi-worker", daemon=True)
+            self._workers.append(t)
+            t.start()
+
     def _work(self) -> None:
         while True:
             job = self._jobs.get()
+            with self._idle_lock:
+                self._idle -= 1
             if job is None:
                 return
             conn, req = job
             resp = self._answer(req)
             self._done.append((conn, resp))
             self._wake()
+            with self._idle_lock:
+                self._idle += 1
 
     def _respond(self, conn: _Conn, resp: Response) -> None:
         conn.busy = True
