@@ -275,7 +275,9 @@ def test_status_reads_the_last_recorded_state_when_the_broker_is_unreachable(
                  "status": "online" if online else "offline", "time": DAY1,
                  "mode": "smart", "oil_today_ml": 12.5, "alarms": ["low_level"]}), retain=True)
         assert got.acquire(timeout=20)
-        if len(store.last_states()) < 2:
+        with psycopg.connect(pg_url) as conn:  # not the recorder's busy connection
+            states = conn.execute("SELECT count(*) FROM guidelube_state_last").fetchone()
+        if states != (2,):
             assert got.acquire(timeout=20)
     finally:
         stop.set()
@@ -291,6 +293,12 @@ def test_status_reads_the_last_recorded_state_when_the_broker_is_unreachable(
     assert "the last recorded state from" in captured.err
     # without --db an unreachable broker stays an error
     assert main(["fleet", "status", "--broker", f"mqtt://127.0.0.1:{broker.port}"]) == 2
+
+
+def stored(url: str) -> int:
+    with psycopg.connect(url) as conn:
+        row = conn.execute("SELECT count(*) FROM guidelube_events").fetchone()
+    return int(row[0]) if row else 0
 
 
 def test_messages_the_database_would_refuse_are_ignored_and_the_recorder_goes_on(
@@ -321,12 +329,12 @@ def test_messages_the_database_would_refuse_are_ignored_and_the_recorder_goes_on
             publish_once(broker.port, "guidelube/v1/s1/m1/event/lube",
                          json.dumps(e, allow_nan=True))
         deadline = time.monotonic() + 30
-        while len(store.query("SELECT event_id FROM guidelube_events")) < 2:
+        while stored(pg_url) < 2:  # the test's own connection: the recorder's is busy
             assert time.monotonic() < deadline, "the batch was never stored"
             time.sleep(0.05)
         # and the recorder is still there for the next one
         publish_once(broker.port, "guidelube/v1/s1/m1/event/lube", json.dumps(good[2]))
-        while len(store.query("SELECT event_id FROM guidelube_events")) < 3:
+        while stored(pg_url) < 3:
             assert time.monotonic() < deadline and t.is_alive(), "the recorder stopped"
             time.sleep(0.05)
     finally:
