@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import paho.mqtt.client as mqtt  # noqa: E402
 from guidelube.config.mqtt import MqttConfig  # noqa: E402
 from guidelube.mqtt.link import MqttLink  # noqa: E402
-from guidelube.mqtt.outbox import create_schema, enqueue  # noqa: E402
+from guidelube.state.outbox import create_schema, enqueue  # noqa: E402
 from mqtt_helpers import Broker, Subscriber  # noqa: E402
 from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion  # noqa: E402
 

@@ -30,6 +30,7 @@ from guidelube.config import parse_config  # noqa: E402
 from guidelube_tools.sim.server import SimServer  # noqa: E402
 from mqtt_helpers import Broker  # noqa: E402
 from paho.mqtt.enums import CallbackAPIVersion, MQTTProtocolVersion  # noqa: E402
+from procstat import mem_kib  # noqa: E402
 
 BASE = "guidelube/v1/test/lathe-1"
 BIG = json.dumps({"mode": "x" * 60_000})
@@ -46,10 +47,7 @@ def kinds() -> dict[str, list[tuple[str, str]]]:
 
 
 def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    raise RuntimeError("no VmRSS")
+    return mem_kib(pid)["VmRSS"] / 1024.0
 
 
 def flood(port: int, messages: list[tuple[str, str]], seconds: float, rate: float) -> int:

@@ -20,21 +20,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests"))
 from mqtt_helpers import Broker  # noqa: E402
 from process_box import ProcessBox  # noqa: E402
+from procstat import cpu_s, mem_kib  # noqa: E402
 from sparkplug_host import SparkplugHost  # noqa: E402
-
-
-def _status(pid: int) -> dict[str, int]:
-    out = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        k, _, v = line.partition(":")
-        if k in ("VmRSS", "VmHWM"):
-            out[k] = int(v.split()[0])
-    return out
-
-
-def _cpu(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def measure(sparkplug: bool, seconds: float) -> dict[str, float]:
@@ -54,10 +41,10 @@ def measure(sparkplug: bool, seconds: float) -> dict[str, float]:
                     break
                 time.sleep(0.2)
             time.sleep(3.0)  # start-up done
-            c0, t0 = _cpu(proc.pid), time.monotonic()
+            c0, t0 = cpu_s(proc.pid), time.monotonic()
             time.sleep(seconds)
-            cpu = (_cpu(proc.pid) - c0) / (time.monotonic() - t0) * 100
-            mem = _status(proc.pid)
+            cpu = (cpu_s(proc.pid) - c0) / (time.monotonic() - t0) * 100
+            mem = mem_kib(proc.pid)
             messages = len(host.seen)
         finally:
             host.stop()

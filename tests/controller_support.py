@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from guidelube.fis import FisModel, save_fis
+from guidelube_tools.sim.roles import SIGNAL_ROLES
 from guidelube_tools.toml_write import dumps
 
 SOURCE_DATA = Path(__file__).resolve().parent.parent / "tools" / "guidelube_tools" / "sim" / "data"
@@ -147,16 +148,9 @@ def base_config(tmp_path: Path, **sections: dict[str, Any]) -> Any:
     return parse_config(data, "test.toml")
 
 
-SIM_IO_TOML = Path(__file__).resolve().parent.parent / "tools" / "guidelube_tools" / "sim" / \
-    "sim_io.toml"
-SIM_SIGNALS = {
-    "z_current": "z_current", "x_current": "x_current", "spindle_current": "spindle_current",
-    "temperatures": ["temp_ta", "temp_tb", "temp_tc", "temp_td"],
-    "ambient_temperature": "ambient_temp", "pump_relay": "pump_relay",
-    "pressure_switch": "pressure_switch", "low_level": "low_level_switch",
-    "alarm_output": "alarm_output", "plc_speed": "spindle_speed", "plc_doc": "depth_of_cut",
-    "plc_feed": "feed", "plc_cutting": "cutting",
-}
+SIM_IO_TOML = (Path(__file__).resolve().parent.parent / "tools" / "guidelube_tools" / "sim"
+               / "sim_io.toml")
+SIM_SIGNALS = SIGNAL_ROLES  # the simulator's wiring, role by role (sim/roles.py)
 
 
 def sim_io_data() -> dict[str, Any]:

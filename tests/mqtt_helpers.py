@@ -285,7 +285,7 @@ def _box_main(argv: list[str]) -> int:
 
     from guidelube.config.mqtt import MqttConfig
     from guidelube.mqtt.link import MqttLink
-    from guidelube.mqtt.outbox import create_schema, enqueue
+    from guidelube.state.outbox import create_schema, enqueue
 
     port, db, machine, n, period = int(argv[0]), argv[1], argv[2], int(argv[3]), float(argv[4])
     cfg = MqttConfig(host="127.0.0.1", port=port, reconnect_min_s=0.05, reconnect_max_s=0.2)

@@ -21,7 +21,7 @@ import pytest
 from guidelube.clock import SimulatedClock
 from guidelube.config.mqtt import MqttConfig
 from guidelube.mqtt.link import Backoff, MqttLink
-from guidelube.mqtt.outbox import Outbox
+from guidelube.state.outbox import Outbox
 from mqtt_helpers import Broker, Subscriber
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 from guidelube.errors import InputError
-from guidelube.mqtt.outbox import Outbox, create_schema, enqueue
+from guidelube.state.outbox import Outbox, create_schema, enqueue
 
 
 def _conn(path: Path) -> sqlite3.Connection:

@@ -301,7 +301,7 @@ def test_a_state_directory_that_cannot_be_created_gives_an_in_memory_store(tmp_p
         assert "in-memory" in store.start_problem
         assert store.shared_path.startswith("file:") and "mode=memory" in store.shared_path
         # the MQTT link's outbox reaches the same in-memory database
-        from guidelube.mqtt.outbox import Outbox
+        from guidelube.state.outbox import Outbox
 
         store.raise_alarm("storage_error", "x", 1.0)
         box = Outbox(store.shared_path)

@@ -13,9 +13,8 @@ from pathlib import Path
 import jsonschema
 import pytest
 from guidelube.core.resolution import LUBE_DECIMALS, SHADOW_DECIMALS
-from guidelube.mqtt import outbox
 from guidelube.mqtt.payloads import LubeEvent, ShadowDecision, StatePayload
-from guidelube.state import StateStore
+from guidelube.state import StateStore, outbox
 from guidelube.state.shadow import shadow_ledger, shadow_state
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas" / "mqtt"

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from guidelube.config.io import KNOWN_SIGNALS
 from test_sim_cli import GUIDELUBE, SimProcess  # tests/ is on sys.path (rootdir import)
 
 REPO = Path(__file__).resolve().parent.parent
@@ -60,24 +61,8 @@ def test_io_read_prints_every_signal_with_good_quality(
 ) -> None:
     sim, cfg = running_sim
     readings = io_read(cfg)
-    assert set(readings) == {
-        "z_current",
-        "x_current",
-        "spindle_current",
-        "temp_ta",
-        "temp_tb",
-        "temp_tc",
-        "temp_td",
-        "ambient_temp",
-        "pump_relay",
-        "alarm_output",
-        "pressure_switch",
-        "low_level_switch",
-        "spindle_speed",
-        "feed",
-        "depth_of_cut",
-        "cutting",
-    }
+    # every signal the controller looks for but the pump's current (no clamp wired)
+    assert set(readings) == set(KNOWN_SIGNALS) - {"pump_current"}
     assert set(qualities(readings).values()) == {"good"}, qualities(readings)
     state = json.loads(sim.send("state"))
     assert readings["spindle_speed"]["value"] == pytest.approx(state["values"]["spindle_speed"])

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from guidelube.clock import SimulatedClock
 from guidelube.config import load_config
-from guidelube.config.io import IoConfig
+from guidelube.config.io import KNOWN_SIGNALS, IoConfig
 from guidelube.errors import ConfigError, GuidelubeError
 from guidelube.inputs import open_inputs
 from guidelube_tools.sim.register_map import build_register_map
@@ -26,23 +26,9 @@ SETS = [
     ["moxa-e1240", "adam-6018", "moxa-e1214"],
     ["wago-750-352-lube"],
 ]
-CONTROLLER_SIGNALS = {
-    "z_current",
-    "x_current",
-    "spindle_current",
-    "temp_ta",
-    "temp_tb",
-    "temp_tc",
-    "temp_td",
-    "pump_relay",
-    "alarm_output",
-    "pressure_switch",
-    "low_level_switch",
-    "spindle_speed",
-    "feed",
-    "depth_of_cut",
-    "cutting",
-}
+# every signal the controller looks for, but the ambient thermocouple (not on every set of
+# modules) and the pump's current (no clamp wired)
+CONTROLLER_SIGNALS = set(KNOWN_SIGNALS) - {"ambient_temp", "pump_current"}
 
 
 @pytest.fixture

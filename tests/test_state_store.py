@@ -84,7 +84,7 @@ def test_alarm_raised_once_cleared_and_acked(tmp_path):
 
 
 def test_alarm_and_lube_events_land_in_the_mqtt_outbox_in_the_same_commit(tmp_path):
-    pytest.importorskip("guidelube.mqtt.outbox")
+    pytest.importorskip("guidelube.state.outbox")
     store = StateStore(tmp_path / "s.db", machine="lathe-1")
     store.raise_alarm("low_level", "reservoir low", 10.0)
     _begin(store, 1, 100.0)

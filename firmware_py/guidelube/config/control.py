@@ -12,8 +12,8 @@ from typing import Any, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
+from guidelube import source
 from guidelube.config.base import Section
-from guidelube.core import source
 
 # Far beyond any sensible margin (the source's levels are 15 N wide); a typo, not a choice.
 MAX_FRICTION_MARGIN_N = 1000.0

@@ -6,7 +6,7 @@ call `CommandQueue.call`, which waits for the reply); the loop drains the queue 
 tick, runs each command between pump decisions through the one command path
 (guidelube.controller.commands.run_command) and calls `reply` with the result. Events (lube
 cycles, alarms) are written by the loop to the SQLite outbox in the same transaction as the
-record they describe (guidelube.mqtt.outbox), so none is lost; the MQTT link only reads the
+record they describe (guidelube.state.outbox), so none is lost; the MQTT link only reads the
 outbox, publishes in order, and deletes what the broker acknowledged.
 """
 

@@ -27,8 +27,8 @@ def job(ctl: Controller, args: dict[str, Any]) -> dict[str, Any]:
     conditions: dict[str, float] = {}
     for key in ("speed_rpm", "doc_mm", "feed_mm_rev"):
         v = args.get(key)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not \
-                math.isfinite(v) or v <= 0:
+        if (isinstance(v, bool) or not isinstance(v, int | float)
+                or not math.isfinite(v) or v <= 0):
             raise InputError(f"job {key} = {v!r}: must be a number > 0")
         conditions[key] = float(v)
     ctl.job = conditions
@@ -61,8 +61,8 @@ def lube_now(ctl: Controller, args: dict[str, Any]) -> dict[str, Any]:
         raise GuidelubeError(f"lube-now: pump in fault ({s.fault_reason})")
     max_on_s = ctl.cfg.pump.max_on_s
     secs = args.get("seconds", ctl.cfg.control.ordinary_on_s)
-    if isinstance(secs, bool) or not isinstance(secs, int | float) or \
-            not 0 < secs <= max_on_s:
+    if (isinstance(secs, bool) or not isinstance(secs, int | float)
+            or not 0 < secs <= max_on_s):
         raise InputError(f"lube-now seconds = {secs!r}: must be > 0 and <= {max_on_s:g} "
                          "([pump] max_on_s)")
     ctl.manual_cycle(float(secs))

@@ -7,10 +7,9 @@ the transducer signal); this tracker only decides where a window starts and ends
 with a minimum duration) and leaves the first and last `spike_max_s` of a window out of IM,
 which is where the reversal spikes fall. Pure: values and times in, windows out.
 
-Why not guidelube.core.conditioning.CuttingDetector (the I/O part's): its IM is the level
-sustained for `spike_reject_s`, which needs samples denser than that (a waveform block);
-the controller sees one polled value every 0.5-3 s, where that rule finds no IM at all.
-With waveform blocks polled, switch to it.
+Why not IM as the level sustained for a spike-rejection time (a rule that needs samples
+denser than that, a waveform block): the controller sees one polled value every 0.5-3 s,
+where that rule finds no IM at all.
 """
 
 from __future__ import annotations

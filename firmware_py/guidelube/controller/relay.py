@@ -184,8 +184,8 @@ class RelayGuard:
         relay the I/O module dropped after the ON read back (its communication watchdog,
         a power blip), which no request would write again. Returns whether it read back."""
         with self._lock:
-            if not self._on or self._on_since is None or self._tripped \
-                    or self._off_pending_since is not None:
+            if (not self._on or self._on_since is None or self._tripped
+                    or self._off_pending_since is not None):
                 return False
             self.reasserts += 1
             self._confirmed = self._safe_write(True)

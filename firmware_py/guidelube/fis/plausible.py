@@ -27,8 +27,8 @@ import math
 from collections.abc import Iterator, Sequence
 from typing import Any
 
-from guidelube.core.source import FRICTION_LEVELS_N
 from guidelube.fis.model import FisModel
+from guidelube.source import FRICTION_LEVELS_N
 
 # points x rules x inputs of one plausibility check (scalar evaluations, ~0.1 s worst case)
 PLAUSIBLE_CELLS = 2**19

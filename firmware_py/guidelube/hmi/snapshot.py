@@ -23,6 +23,7 @@ from types import MappingProxyType
 from typing import Any
 
 from guidelube import __version__
+from guidelube.signals import Reading
 
 log = logging.getLogger("guidelube.hmi")
 
@@ -72,16 +73,15 @@ def build_snapshot(ctl: Any, roles: Mapping[str, str] | None = None,
     state = ctl.cycle.state
     view = ctl.view
     signals: dict[str, Any] = {}
-    for name, r in ctl.readings.items():
-        q = getattr(r, "quality", "unknown")
-        value = getattr(r, "value", None)
+    readings: Mapping[str, Reading] = ctl.readings
+    for name, r in readings.items():
         signals[name] = {
-            "value": value if isinstance(value, bool) else _num(value),
-            "unit": str(getattr(r, "unit", "")),
-            "quality": str(getattr(q, "value", q)),
-            "detail": str(getattr(r, "detail", "")),
-            "timestamp": _num(getattr(r, "timestamp", None)),
-            "raw": _num(getattr(r, "raw", None)),
+            "value": r.value if isinstance(r.value, bool) else _num(r.value),
+            "unit": r.unit,
+            "quality": r.quality.value,
+            "detail": r.detail,
+            "timestamp": _num(r.timestamp),
+            "raw": _num(r.raw),
         }
     decision = state.decision.to_dict() if state.decision is not None else None
     relay = ctl.relay.status

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import random
 import ssl
 import threading
@@ -38,13 +37,10 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 from guidelube import __version__
 from guidelube.clock import Clock, RealClock
 from guidelube.config.mqtt import MqttConfig
-from guidelube.controller.api import Command, CommandHandler, CommandQueue
+from guidelube.controller.api import CommandHandler, CommandQueue
 from guidelube.mqtt import topics
-from guidelube.mqtt.commands import CommandRefused, parse_command, run_command
-from guidelube.mqtt.outbox import FillAlarm, Outbox, OutboxRow
-
-# replies waiting for the link thread, at most (issue 21: bounded memory under floods)
-MAX_PENDING_REPLIES = 100
+from guidelube.mqtt.replies import CommandReplies, json_props
+from guidelube.state.outbox import FillAlarm, Outbox, OutboxRow
 
 log = logging.getLogger("guidelube.mqtt")
 
@@ -126,8 +122,6 @@ class MqttLink:
         self.cfg = cfg
         self.site, self.machine = site, machine
         self.clock: Clock = clock or RealClock()
-        self._commands = commands
-        self._handler = handler
         self._on_alarm = on_alarm
         self._password = cfg.resolve_password(config_dir)
         # retained (topic, JSON text) published at every connect: Home Assistant discovery
@@ -147,16 +141,9 @@ class MqttLink:
         self._lock = threading.Lock()
         self._state_doc: dict[str, Any] = {}
         self._state_dirty = False
-        # bounded: a flood of commands (1000/s, accepted or refused) costs at most this
-        # many waiting replies; past it a reply is dropped and counted (the command was
-        # refused as busy or already answered; the flood's sender learns nothing new)
-        self._replies: queue.Queue[tuple[str, dict[str, Any], Properties | None, str | None]] = (
-            queue.Queue(maxsize=MAX_PENDING_REPLIES)
-        )
-        self.replies_dropped = 0
-        # replies handed to paho and not yet acknowledged: at most the inflight window, so
-        # paho's own queue (unbounded: max_queued_messages 0, for the outbox) never grows
-        self._reply_inflight: set[int] = set()
+        self._replies = CommandReplies(cfg, site=site, machine=machine, clock=self.clock,
+                                       errors=self._errors, wake=self._wake,
+                                       commands=commands, handler=handler)
         # in flight: paho mid -> outbox row id; `_sent_upto` is the highest row id handed to
         # paho on this connection, so a row is never published twice on one connection
         self._inflight: dict[int, int] = {}
@@ -168,6 +155,11 @@ class MqttLink:
         self.connects = 0  # successful connections so far (for status and tests)
 
     # -- the loop's side (any thread) ----------------------------------------------------
+    @property
+    def replies_dropped(self) -> int:
+        """Replies dropped under a flood of commands (CommandReplies.dropped)."""
+        return self._replies.dropped
+
     def start(self) -> None:
         if self._thread is not None:
             return
@@ -341,7 +333,7 @@ class MqttLink:
         client, self._client = self._client, None
         self._connected = False
         self._inflight.clear()
-        self._reply_inflight.clear()
+        self._replies.inflight.clear()
         self._sent_upto = 0
         if client is not None:
             try:
@@ -363,7 +355,7 @@ class MqttLink:
         client = self._client
         assert client is not None
         self._publish_state_if_dirty(client)
-        self._publish_replies(client)
+        self._replies.publish(client)
         published = self._drain(client)
         rc = client.loop(timeout=0.05)
         self._flush_acks()
@@ -373,7 +365,7 @@ class MqttLink:
             return
         self._errors.clear("disconnect")
         self._errors.clear("loop")
-        if not (published or self._more_pending or self._inflight or self._reply_inflight
+        if not (published or self._more_pending or self._inflight or self._replies.inflight
                 or self._wake.is_set()):
             # nothing to send or wait for: sleep until woken, but keep the loop (pings,
             # commands) alive
@@ -430,17 +422,7 @@ class MqttLink:
     def _json_props(
         self, packet: int = PacketTypes.PUBLISH, expiry_s: int | None = None
     ) -> Properties | None:
-        """MQTT 5: every payload is JSON (content type, payload format indicator 1 =
-        UTF-8), so any MQTT 5 tool decodes it without guessing; MQTT 3.1.1 has no
-        properties."""
-        if self.cfg.protocol != "5":
-            return None
-        props = Properties(packet)
-        props.ContentType = "application/json"
-        props.PayloadFormatIndicator = 1
-        if expiry_s is not None:
-            props.MessageExpiryInterval = expiry_s
-        return props
+        return json_props(self.cfg.protocol, packet, expiry_s)
 
     # -- outbox --------------------------------------------------------------------------
     def _drain(self, client: mqtt.Client) -> int:
@@ -494,7 +476,7 @@ class MqttLink:
     def _on_publish(
         self, client: mqtt.Client, userdata: Any, mid: int, reason_code: Any, properties: Any
     ) -> None:
-        self._reply_inflight.discard(mid)
+        self._replies.inflight.discard(mid)
         row_id = self._inflight.pop(mid, None)
         if row_id is None:
             return  # state or reply: nothing stored
@@ -529,95 +511,9 @@ class MqttLink:
     # -- commands ------------------------------------------------------------------------
     def _on_message(self, client: mqtt.Client, userdata: Any, msg: mqtt.MQTTMessage) -> None:
         try:
-            self._handle_message(msg)
+            self._replies.handle(msg)
         except Exception as exc:  # a hostile payload must never take the link down
             self._errors.error("message", f"mqtt: command handling failed: {type(exc).__name__}")
-
-    def _handle_message(self, msg: mqtt.MQTTMessage) -> None:
-        parsed = topics.parse(msg.topic)
-        if parsed is None or parsed.kind != "cmd" or parsed.name is None:
-            return
-        if parsed.site != self.site or parsed.machine != self.machine:
-            return  # not our subscription; the broker should not have sent it
-        name = parsed.name
-        props = getattr(msg, "properties", None)
-        response_topic = getattr(props, "ResponseTopic", None) if props is not None else None
-        correlation = getattr(props, "CorrelationData", None) if props is not None else None
-        request_id: str | None = None
-        try:
-            args = parse_command(
-                name,
-                bytes(msg.payload),
-                machine=self.machine,
-                max_bytes=self.cfg.max_command_bytes,
-                retained=bool(msg.retain),
-            )
-            request_id = args.get("request_id")
-        except CommandRefused as exc:
-            self._queue_reply(name, {"ok": False, "error": str(exc)}, correlation, response_topic)
-            return
-
-        def reply(body: dict[str, Any]) -> None:
-            self._queue_reply(name, dict(body, request_id=request_id), correlation, response_topic)
-
-        command = Command(
-            name=name,
-            args=args,
-            reply=reply,
-            correlation=correlation.hex() if isinstance(correlation, bytes) else None,
-        )
-        if self._commands is not None:
-            if not self._commands.put(command):
-                reply({"ok": False, "error": "busy: too many commands waiting; nothing changed"})
-        elif self._handler is not None:
-            run_command(self._handler, command)
-        else:
-            reply({"ok": False, "error": "this box accepts no commands"})
-
-    def _queue_reply(
-        self,
-        name: str,
-        body: dict[str, Any],
-        correlation: bytes | None,
-        response_topic: str | None,
-    ) -> None:
-        doc = {k: v for k, v in body.items() if v is not None}
-        doc.update(command=name, machine=self.machine, time=self.clock.time())
-        doc.setdefault("ok", False)
-        props = self._json_props()
-        if props is not None and correlation is not None:
-            props.CorrelationData = correlation
-        try:
-            self._replies.put_nowait((name, doc, props, response_topic))
-        except queue.Full:
-            self.replies_dropped += 1
-            self._errors.error("replies", "mqtt: commands arrive faster than replies can be "
-                               f"sent: replies dropped (more than {MAX_PENDING_REPLIES} "
-                               "waiting)")
-        self._wake.set()
-
-    def _publish_replies(self, client: mqtt.Client) -> None:
-        while len(self._reply_inflight) < self.cfg.inflight_window:
-            try:
-                name, doc, props, response_topic = self._replies.get_nowait()
-            except queue.Empty:
-                if not self._reply_inflight:
-                    self._errors.clear("replies")
-                return
-            # always reply/{name}; also the MQTT 5 response topic when the request named
-            # another one (the broker's ACL decides whether this box may publish there)
-            text = json.dumps(doc, default=str)
-            own = topics.reply(self.site, self.machine, name)
-            targets = [own]
-            if response_topic and response_topic != own:
-                targets.append(response_topic)
-            for topic in targets:
-                try:
-                    info = client.publish(topic, text, qos=1, properties=props)
-                    if info.rc == MQTTErrorCode.MQTT_ERR_SUCCESS:
-                        self._reply_inflight.add(info.mid)
-                except (ValueError, TypeError) as exc:
-                    self._errors.error("reply", f"mqtt: cannot publish a reply on {topic!r}: {exc}")
 
     # -- shutdown ------------------------------------------------------------------------
     def _shutdown(self) -> None:
@@ -626,7 +522,7 @@ class MqttLink:
             self._drop_connection()
             return
         try:
-            self._publish_replies(client)
+            self._replies.publish(client)
             info = client.publish(
                 topics.state(self.site, self.machine),
                 json.dumps(self._offline_state("shutdown")),

@@ -4,9 +4,9 @@ Owns the schema (versioned in `meta`) and every write the controller makes: cycl
 with their inputs and reasons, oil counters (total, per mode, per level, per day) that only
 ever grow, the serialised cycle state, the reservoir estimate, alarms, active model
 versions and detected cutting windows. WAL mode; each must-survive change is ONE transaction
-committed with synchronous=FULL, and the MQTT outbox row describing it (when the MQTT part's
-outbox module is present) is written in that same transaction, so an event is never lost
-and never sent for a change that did not happen.
+committed with synchronous=FULL, and the outbox row describing it (state/outbox.py: a table
+of state, which the MQTT link reads; storage knows no network) is written in that same
+transaction, so an event is never lost and never sent for a change that did not happen.
 
 The store takes timestamps as arguments (the controller's injected clock); it reads no clock.
 
@@ -33,11 +33,11 @@ from pathlib import Path
 from typing import Any
 
 from guidelube.errors import DataFileError
+from guidelube.state import outbox
+from guidelube.state.kept import KeptWrites
 
 SCHEMA_VERSION = 1
 log = logging.getLogger(__name__)
-# writes kept while storage fails; past this the oldest cutting windows are dropped first
-PENDING_LIMIT = 10_000
 
 
 def _deferrable(
@@ -52,7 +52,7 @@ def _deferrable(
             def run() -> Any:
                 return fn(self, *args, **kwargs)
 
-            done, value = self._write(fn.__name__, run)
+            done, value = self._kept.write(fn.__name__, run)
             return value if done else result(self, *args, **kwargs)
 
         return method
@@ -158,13 +158,71 @@ class CycleEnd:
     day: str  # local date, YYYY-MM-DD, of the cycle's start
 
 
-def _outbox() -> Any | None:
-    """The MQTT part's outbox module, when it is installed (a box may run without MQTT)."""
+def _close_quietly(conn: sqlite3.Connection | None) -> None:
+    """A connection opened before the start failed: closed, so nothing holds the file."""
+    if conn is not None:
+        try:
+            conn.close()
+        except sqlite3.Error:
+            pass
+
+
+def _stored_version(conn: sqlite3.Connection, path: Path) -> int | None:
     try:
-        from guidelube.mqtt import outbox
-    except ImportError:
-        return None
-    return outbox
+        row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+    except sqlite3.OperationalError:
+        return None  # a new file: no meta table yet
+    if row is not None and int(row[0]) > SCHEMA_VERSION:
+        raise DataFileError(
+            f"{path}: state schema version {row[0]} is newer than this guidelube "
+            f"understands ({SCHEMA_VERSION}); refusing to touch it"
+        )
+    return int(row[0]) if row is not None else None
+
+
+def _check_integrity(conn: sqlite3.Connection) -> None:
+    """A file SQLite opens may still be damaged where no query of the start reaches (a
+    file truncated to half): a quick check reads every page once, at start only."""
+    row = conn.execute("PRAGMA quick_check(1)").fetchone()
+    if row is None or str(row[0]).lower() != "ok":
+        raise sqlite3.DatabaseError(
+            f"database disk image is malformed ({row[0] if row else 'no answer'})")
+
+
+def _connect(path: Path, *, readonly: bool, memory: str | None) -> sqlite3.Connection:
+    """The store's connection: a shared in-memory database named `memory`, a WAL reader
+    (`readonly`), or the controller's writer of the file."""
+    if memory is not None:
+        conn = sqlite3.connect(memory, uri=True, isolation_level=None, timeout=10.0,
+                               check_same_thread=False)
+    elif readonly:
+        # a WAL reader takes no lock a writer waits for; the URI mode makes every write
+        # fail instead of silently creating or migrating something
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True,
+                               isolation_level=None, timeout=10.0, check_same_thread=False)
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # isolation_level=None: we issue BEGIN/COMMIT ourselves, so a transaction is
+        # exactly what we say it is
+        conn = sqlite3.connect(str(path), isolation_level=None, timeout=10.0,
+                               check_same_thread=False)
+    conn.row_factory = sqlite3.Row
+    if memory is None and not readonly:
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute("PRAGMA synchronous=FULL")
+        conn.execute("PRAGMA foreign_keys=ON")
+    return conn
+
+
+def _open_error(path: Path, exc: BaseException) -> Exception:
+    """The one-line error of a store that could not be opened."""
+    if isinstance(exc, DataFileError):
+        return exc
+    if isinstance(exc, sqlite3.DatabaseError) and not isinstance(exc, sqlite3.OperationalError):
+        # not a database, malformed: the file is damaged
+        return DamagedStateFile(f"{path}: cannot open state database: {exc}")
+    # cannot open, read-only, disk full, locked; or the OS refused
+    return DataFileError(f"{path}: cannot open state database: {exc}")
 
 
 class StateStore:
@@ -180,10 +238,7 @@ class StateStore:
         self.path = Path(path)
         self.machine = machine
         self.readonly = readonly
-        self._pending: list[tuple[str, Callable[[], Any]]] = []
-        self._write_error: str | None = None  # why writes are being kept, while they are
-        # why this store runs in memory (its file could not be used at start), or None
-        self.start_problem: str | None = start_problem
+        self._kept = KeptWrites(self.path, start_problem)
         # what the MQTT link's outbox connects to: the file, or the shared in-memory db
         self.shared_path: str = str(self.path)
         # end_cycle calls so far: the shadow summary is read again after each
@@ -194,92 +249,32 @@ class StateStore:
                 # the file could not be used: the same schema in a shared in-memory
                 # database (the link's outbox connects to it by name), lost at exit
                 self.shared_path = f"file:guidelube-state-{uuid.uuid4().hex}?mode=memory&cache=shared"
-                self.conn = sqlite3.connect(self.shared_path, uri=True, isolation_level=None,
-                                            timeout=10.0, check_same_thread=False)
-                self.conn.row_factory = sqlite3.Row
-                self._migrate(reservoir_ml)
-            elif readonly:
-                # a WAL reader takes no lock a writer waits for; the URI mode makes every
-                # write fail instead of silently creating or migrating something
-                self.conn = sqlite3.connect(
-                    f"{self.path.resolve().as_uri()}?mode=ro", uri=True,
-                    isolation_level=None, timeout=10.0, check_same_thread=False)
-                self.conn.row_factory = sqlite3.Row
-                self._check_version()
+            self.conn = _connect(self.path, readonly=readonly,
+                                 memory=self.shared_path if start_problem is not None else None)
+            if readonly:
+                if _stored_version(self.conn, self.path) is None:
+                    raise DataFileError(f"{self.path}: not a guidelube state database (no "
+                                        "schema version); nothing was changed")
             else:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                # isolation_level=None: we issue BEGIN/COMMIT ourselves, so a transaction
-                # is exactly what we say it is
-                self.conn = sqlite3.connect(
-                    str(self.path), isolation_level=None, timeout=10.0,
-                    check_same_thread=False)
-                self.conn.row_factory = sqlite3.Row
-                self.conn.execute("PRAGMA journal_mode=WAL")
-                self.conn.execute("PRAGMA synchronous=FULL")
-                self.conn.execute("PRAGMA foreign_keys=ON")
                 self._migrate(reservoir_ml)
-                self._check_integrity()
+                if start_problem is None:
+                    _check_integrity(self.conn)
             # active alarm codes, so that the loop's per-tick "clear if raised" costs no I/O
             self._active = {
                 str(r[0]) for r in self.conn.execute(
                     "SELECT code FROM alarms WHERE cleared_at IS NULL")
             }
-        except DataFileError:
-            self._close_quietly()
-            raise
-        except sqlite3.OperationalError as exc:  # cannot open, read-only, disk full, locked
-            self._close_quietly()
-            raise DataFileError(f"{self.path}: cannot open state database: {exc}") from None
-        except sqlite3.DatabaseError as exc:  # not a database, malformed: the file is damaged
-            self._close_quietly()
-            raise DamagedStateFile(f"{self.path}: cannot open state database: {exc}") from None
-        except OSError as exc:
-            self._close_quietly()
-            raise DataFileError(f"{self.path}: cannot open state database: {exc}") from None
-        self._outbox = _outbox()
-        if self._outbox is not None and not readonly:
-            # it runs its own script and commit: not inside one of ours
-            self._outbox.create_schema(self.conn)
+        except (DataFileError, sqlite3.DatabaseError, OSError) as exc:
+            _close_quietly(getattr(self, "conn", None))
+            raise _open_error(self.path, exc) from None
+        if not readonly:
+            # the outbox's tables (state/outbox.py): it runs its own script and commit, not
+            # inside one of ours
+            outbox.create_schema(self.conn)
 
     # -- plumbing -----------------------------------------------------------------------
-    def _close_quietly(self) -> None:
-        """A connection opened before the start failed: closed, so nothing holds the file."""
-        conn = getattr(self, "conn", None)
-        if conn is not None:
-            try:
-                conn.close()
-            except sqlite3.Error:
-                pass
-
-    def _stored_version(self) -> int | None:
-        try:
-            row = self.conn.execute(
-                "SELECT value FROM meta WHERE key = 'schema_version'"
-            ).fetchone()
-        except sqlite3.OperationalError:
-            return None  # a new file: no meta table yet
-        if row is not None and int(row[0]) > SCHEMA_VERSION:
-            raise DataFileError(
-                f"{self.path}: state schema version {row[0]} is newer than this guidelube "
-                f"understands ({SCHEMA_VERSION}); refusing to touch it"
-            )
-        return int(row[0]) if row is not None else None
-
-    def _check_version(self) -> None:
-        if self._stored_version() is None:
-            raise DataFileError(f"{self.path}: not a guidelube state database (no schema "
-                                "version); nothing was changed")
-
-    def _check_integrity(self) -> None:
-        """A file SQLite opens may still be damaged where no query of the start reaches (a
-        file truncated to half): a quick check reads every page once, at start only."""
-        row = self.conn.execute("PRAGMA quick_check(1)").fetchone()
-        if row is None or str(row[0]).lower() != "ok":
-            raise sqlite3.DatabaseError(
-                f"database disk image is malformed ({row[0] if row else 'no answer'})")
-
     def _migrate(self, reservoir_ml: float) -> None:
-        self._stored_version()
+        _stored_version(self.conn, self.path)
         with self.transaction():
             for stmt in _SCHEMA.split(";"):
                 if stmt.strip():
@@ -314,89 +309,34 @@ class StateStore:
             except sqlite3.Error as exc:
                 log.debug("rollback: %s", exc)
 
-    # -- writes when storage fails --------------------------------------------------------
-    def _write(self, what: str, run: Callable[[], Any]) -> tuple[bool, Any]:
-        """(True, result) when written now; (False, None) when kept for flush(): storage
-        failed now, or earlier writes are still waiting (the order is kept)."""
-        if self._pending:
-            self._keep(what, run)
-            self.flush()
-            return False, None
-        try:
-            return True, run()
-        except sqlite3.IntegrityError:
-            raise  # a constraint broken is a bug in the caller, not the disk
-        except (sqlite3.DatabaseError, OSError) as exc:
-            self._failed(what, exc)
-            self._keep(what, run)
-            return False, None
-
-    def _keep(self, what: str, run: Callable[[], Any]) -> None:
-        if what == "save_cycle_state" and self._pending and \
-                self._pending[-1][0] == "save_cycle_state":
-            self._pending[-1] = (what, run)  # only the newest state matters
-            return
-        self._pending.append((what, run))
-        if len(self._pending) > PENDING_LIMIT:
-            for i, (w, _) in enumerate(self._pending):
-                if w == "record_cut":
-                    del self._pending[i]
-                    log.warning("state storage failing: a cutting window was dropped")
-                    break
-
-    def _failed(self, what: str, exc: BaseException) -> None:
-        message = f"{what}: {exc}"
-        if self._write_error is None:
-            log.error("%s: state database write failed (%s); keeping changes in memory "
-                      "until it works again", self.path, message)
-        self.write_error = message
-
+    # -- writes when storage fails (state/kept.py) ---------------------------------------
     @property
     def write_error(self) -> str | None:
-        """Why changes are not reaching the state file: a write failing now, or (for the
-        whole run) the reason the file could not be used at start."""
-        return self._write_error if self._write_error is not None else self.start_problem
+        """Why changes are not reaching the state file (KeptWrites.write_error)."""
+        return self._kept.write_error
 
-    @write_error.setter
-    def write_error(self, value: str | None) -> None:
-        self._write_error = value
+    @property
+    def start_problem(self) -> str | None:
+        """Why this store runs in memory (its file could not be used at start), or None."""
+        return self._kept.start_problem
 
     @property
     def pending_writes(self) -> int:
-        return len(self._pending)
+        return len(self._kept.pending)
 
     def flush(self) -> bool:
-        """Write what was kept while storage failed, in order. True when nothing is left
-        and the state reaches its file (an in-memory store never does)."""
-        if self.start_problem is not None:
-            return False
-        while self._pending:
-            what, run = self._pending[0]
-            try:
-                run()
-            except sqlite3.IntegrityError as exc:
-                log.error("%s: kept write %s refused (%s): dropped", self.path, what, exc)
-            except (sqlite3.DatabaseError, OSError) as exc:
-                self.write_error = f"{what}: {exc}"
-                return False
-            self._pending.pop(0)
-        if self._write_error is not None:
-            log.warning("%s: state database writes work again; kept changes written",
-                        self.path)
-        self._write_error = None
-        return True
+        """Write what was kept while storage failed, in order (KeptWrites.flush)."""
+        return self._kept.flush()
 
     def _enqueue(self, kind: str, payload: dict[str, Any]) -> int | None:
-        if self._outbox is None:
-            return None
-        seq = self._outbox.enqueue(self.conn, kind, payload, machine=self.machine)
+        seq = outbox.enqueue(self.conn, kind, payload, machine=self.machine)
         return int(seq) if seq is not None else None
 
     def close(self) -> None:
         """Safe to call twice. Writes still kept for storage are tried once more."""
-        if self._pending and not self.flush():
+        if self._kept.pending and not self.flush():
             log.error("%s: %d state changes could not be written (%s)", self.path,
-                      len(self._pending), self.write_error)
+                      len(self._kept.pending), self.write_error)
         try:
             self.conn.close()
         except sqlite3.Error:
@@ -609,7 +549,7 @@ class StateStore:
             return False
         self._active.add(code)  # active now, for the alarm output, even if kept for later
         log.error("alarm raised: %s: %s", code, message)
-        done, raised = self._write("raise_alarm", lambda: self._raise_alarm_tx(
+        done, raised = self._kept.write("raise_alarm", lambda: self._raise_alarm_tx(
             code, message, at, details))
         return bool(raised) if done else True
 
@@ -636,7 +576,7 @@ class StateStore:
             return False
         self._active.discard(code)
         log.info("alarm cleared: %s", code)
-        done, cleared = self._write("clear_alarm", lambda: self._clear_alarm_tx(code, at))
+        done, cleared = self._kept.write("clear_alarm", lambda: self._clear_alarm_tx(code, at))
         return bool(cleared) if done else True
 
     def _clear_alarm_tx(self, code: str, at: float) -> bool:

@@ -504,7 +504,7 @@ def level_counts(est: Estimate, levels_n: tuple[float, ...] | None = None) -> di
     that hold out every input at once (the conditions between the grid in all inputs)."""
     from bisect import bisect_left
 
-    from guidelube.core import source  # the config's default, without the config models
+    from guidelube import source  # the config's default, without the config models
 
     bounds = levels_n if levels_n is not None else source.FRICTION_LEVELS_N
 

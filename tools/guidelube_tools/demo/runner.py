@@ -29,17 +29,11 @@ from typing import Any
 
 from guidelube.errors import GuidelubeError, InputError
 
+from guidelube_tools.sim.roles import SIGNAL_ROLES
 from guidelube_tools.toml_write import dumps
 
 REPO_SIM_IO = Path(__file__).resolve().parent.parent / "sim" / "sim_io.toml"
-SIGNALS = {
-    "z_current": "z_current", "x_current": "x_current", "spindle_current": "spindle_current",
-    "temperatures": ["temp_ta", "temp_tb", "temp_tc", "temp_td"],
-    "ambient_temperature": "ambient_temp", "pump_relay": "pump_relay",
-    "pressure_switch": "pressure_switch", "low_level": "low_level_switch",
-    "alarm_output": "alarm_output", "plc_speed": "spindle_speed", "plc_doc": "depth_of_cut",
-    "plc_feed": "feed", "plc_cutting": "cutting",
-}
+SIGNALS = SIGNAL_ROLES  # the simulator's wiring, role by role (sim/roles.py)
 SOURCE_LEVELS = [  # (name, speed, doc, feed): the source's five validation levels
     ("finishing", 1000.0, 0.5, 0.1), ("level 2", 750.0, 0.5, 0.25),
     ("medium turning", 500.0, 1.0, 0.25), ("level 4", 500.0, 1.5, 0.4),
@@ -250,8 +244,8 @@ class LiveView:
 def _fmt(v: Any, spec: str = ".2f", unit: str = "") -> str:
     if isinstance(v, str):  # what the simulator serves for a fault: "offline", "open circuit"
         return v
-    if v is None or isinstance(v, bool) or not isinstance(v, int | float) or \
-            not math.isfinite(v):
+    if (v is None or isinstance(v, bool) or not isinstance(v, int | float)
+            or not math.isfinite(v)):
         return "-"
     return f"{v:{spec}}{unit}"
 
@@ -332,8 +326,8 @@ def level_results(cycles: list[dict[str, Any]], mode: str, control: Any) -> list
                      if all(abs(a - b) < 1e-4 for a, b in zip((s, d, f), key, strict=True))),
                     f"job {i}")
         pri = float(basis["pri_s"])
-        oil = float(basis["oil_ml"]) if "oil_ml" in basis and basis["oil_ml"] is not None \
-            else float(last["oil_ml"])
+        oil = (float(basis["oil_ml"]) if "oil_ml" in basis and basis["oil_ml"] is not None
+               else float(last["oil_ml"]))
         inputs = last.get("inputs") or {}
         out.append({
             "level": int(level) if level is not None else i,

@@ -1,5 +1,6 @@
-"""The source's lathe (OKUMA LB15-II, BRIEF section 6) as plain constants: the config's
-defaults, and what the trainer's level counts use without importing the config models."""
+"""The source's lathe (OKUMA LB15-II, BRIEF section 6) as plain constants, on the ground
+floor: the config's defaults, the plausibility gate's levels, and what the trainer's level
+counts use without importing the config models."""
 
 from __future__ import annotations
 
