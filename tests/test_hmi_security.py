@@ -728,3 +728,24 @@ def test_a_request_followed_by_a_half_close_is_answered_then_closed(hmi):
             data += chunk
     # answered in full (the FIN may come with the request or after it), then closed
     assert data.startswith(b"HTTP/1.1 200") and data.endswith(b'"alarms": []}')
+
+
+def test_the_switch_interval_is_the_process_s_own_again_after_the_last_server_closes(
+        tmp_path: Path):
+    import sys
+
+    before = sys.getswitchinterval()
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a, loop_a, _ = _server(tmp_path / "a")
+    b, loop_b, _ = _server(tmp_path / "b")
+    try:
+        assert sys.getswitchinterval() <= 0.0005
+        a.close()
+        assert sys.getswitchinterval() <= 0.0005  # b still serves
+    finally:
+        loop_a.stop()
+        loop_b.stop()
+        a.close()  # idempotent: not counted twice
+        b.close()
+    assert sys.getswitchinterval() == before

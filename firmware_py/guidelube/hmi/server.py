@@ -982,7 +982,7 @@ class HmiServer:
         # the holder is asked to drop it: after the switch interval, 5 ms by default, and
         # a tick waits for it after each of its reads. 0.5 ms bounds that wait; it costs
         # nothing while nobody waits (no drop request is made then).
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        _switch_interval(+1)
         self._thread = threading.Thread(target=self._serve, name="hmi-connections",
                                         daemon=True)
         self._thread.start()
@@ -1001,10 +1001,27 @@ class HmiServer:
             if self._thread is not None:
                 self._thread.join(5)
             reactor.close()
+            _switch_interval(-1)
         listener, self._listener = self._listener, None
         if listener is not None:
             listener.close()
         self.ctx.history.close()
+
+
+_switch_lock = threading.Lock()
+_switch_state = [0, 0.0]  # servers running in this process, the interval before the first
+
+
+def _switch_interval(delta: int) -> None:
+    """The 0.5 ms switch interval while at least one server runs; the process's own
+    interval back when the last one closes (a process-wide setting, so counted)."""
+    with _switch_lock:
+        if delta > 0 and _switch_state[0] == 0:
+            _switch_state[1] = sys.getswitchinterval()
+            sys.setswitchinterval(min(_switch_state[1], SWITCH_INTERVAL_S))
+        _switch_state[0] += delta
+        if delta < 0 and _switch_state[0] == 0:
+            sys.setswitchinterval(_switch_state[1])
 
 
 def handle(ctx: HmiContext, req: Request) -> Response:
