@@ -103,7 +103,7 @@ have_systemctl() { [ "$SYSTEM" = 1 ] && command -v systemctl >/dev/null 2>&1 && 
 
 do_uninstall() {
     if have_systemctl; then
-        systemctl disable --now guidelube.service 2>/dev/null || true
+        systemctl disable --now guidelube.service guidelube-cnc.service 2>/dev/null || true
     fi
     if [ -f "$MANIFEST" ]; then
         # files first, then the directories this script made, deepest first
@@ -278,6 +278,10 @@ do_install() {
 
     command install -m 0644 "$SRC/deploy/guidelube.service" "$ROOT$UNIT_DIR/guidelube.service"
     echo "$UNIT_DIR/guidelube.service" >> "$MANIFEST.new"
+    # the CNC bridge's unit: installed, never enabled by this script (docs/cnc.md)
+    command install -m 0644 "$SRC/deploy/guidelube-cnc.service" \
+        "$ROOT$UNIT_DIR/guidelube-cnc.service"
+    echo "$UNIT_DIR/guidelube-cnc.service" >> "$MANIFEST.new"
     if [ -f "$ROOT$CONF_DIR/guidelube.toml" ]; then
         say "keeping the existing $CONF_DIR/guidelube.toml"
     else

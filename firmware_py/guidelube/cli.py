@@ -32,6 +32,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "guidelube.commands.fis",
     "guidelube.commands.io",
     "guidelube.commands.run",
+    "guidelube.commands.cnc",
 )
 # Workstation commands come from the guidelube-tools distribution through this entry-point
 # group (name = command, value = a module with register(subparsers)); the box does not
@@ -112,7 +113,7 @@ def _innermost(parser: argparse.ArgumentParser, args: argparse.Namespace) -> arg
 
 # the top-level commands the edge modules above register (tests/test_packaging.py checks)
 EDGE_COMMANDS = frozenset({"decide", "friction", "config", "fis", "io", "pump", "run", "status",
-                           "export"})
+                           "export", "cnc"})
 # `guidelube run ...` (the service) registers only the module of `run`: the other commands'
 # modules (and what they import) never load in the controller process.
 RUN_MODULE = "guidelube.commands.run"

@@ -18,6 +18,7 @@ from pydantic import Field, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
 from guidelube.config.base import Section
+from guidelube.config.cnc import CncConfig
 from guidelube.config.control import ControlConfig, FrictionConfig
 from guidelube.config.controller import (
     ControllerConfig,
@@ -53,6 +54,8 @@ class Config(Section):
     """The local web page; absent: the box serves no web page."""
     scada: ScadaConfig | None = None
     """A read-only Modbus TCP server for SCADA; absent: none."""
+    cnc: CncConfig | None = None
+    """The CNC bridge (`guidelube cnc`): cutting conditions from the CNC."""
     # controller part: sections defined in config/controller.py
     pump: PumpConfig = Field(default_factory=PumpConfig)
     """The pump unit: relay limits, pressure alarm, reservoir."""
@@ -66,6 +69,13 @@ class Config(Section):
     """Cutting conditions and cut detection."""
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     """Mode, poll and telemetry periods, signal roles."""
+
+    @model_validator(mode="after")
+    def _cnc_source_has_a_bridge(self) -> Config:
+        if self.cutting.source == "cnc" and self.cnc is None:
+            raise PydanticCustomError(
+                "cnc_source", '[cutting] source = "cnc" needs a [cnc] section (the bridge)')
+        return self
 
     @model_validator(mode="after")
     def _pump_limit_covers_pri(self) -> Config:

@@ -138,12 +138,15 @@ class CuttingConfig(Section):
     """Where the cutting conditions come from, and the default when nothing says.
 
     source = "plc": the signals plc_speed/plc_doc/plc_feed; "command": the last `job`
-    command; "default": the values below. With no known conditions the controller cannot
-    trust a prediction and lubricates in ordinary mode.
+    command; "cnc": the CNC bridge (`guidelube cnc`, [cnc]) for the speed and the feed, the
+    depth of cut from [cnc] programs for the active program, else the job command, else
+    doc_mm below; "default": the values below. With no known conditions the controller
+    cannot trust a prediction and lubricates in ordinary mode.
     """
 
-    source: Literal["plc", "command", "default"] = "default"
-    """Where the cutting conditions come from: PLC signals, the job command, or below."""
+    source: Literal["plc", "command", "cnc", "default"] = "default"
+    """Where the cutting conditions come from: PLC signals, the job command, the CNC
+    bridge, or below."""
     speed_rpm: float | None = Field(None, gt=0, le=100_000)
     """Default spindle speed, rpm."""
     doc_mm: float | None = Field(None, gt=0, le=100)

@@ -32,6 +32,7 @@ from guidelube.core.control_law import (
     ordinary_decision,
     resolve_friction_margin,
 )
+from guidelube.cnc.link import CncView
 from guidelube.errors import InputError
 from guidelube.signals import SignalView
 
@@ -46,13 +47,44 @@ def conditions_key(cond: Mapping[str, float | None]) -> tuple[float, ...]:
     return tuple(round(float(v), 6) if v is not None else math.nan for v in cond.values())
 
 
+def _cnc_doc(cfg: Config, job: Mapping[str, float] | None,
+             cnc: CncView | None) -> tuple[float | None, str]:
+    """With the CNC as the source: the DOC of [cnc] programs for the active program, else
+    the job command's, else [cutting] doc_mm; and where it came from."""
+    if cnc is not None and cnc.doc_mm is not None:
+        return cnc.doc_mm, f"program {cnc.program}"
+    if job is not None and job.get("doc_mm") is not None:
+        return job.get("doc_mm"), "job"
+    if cfg.cutting.doc_mm is not None:
+        return cfg.cutting.doc_mm, "config"
+    return None, "unknown"
+
+
+def condition_sources(cfg: Config, job: Mapping[str, float] | None,
+                      cnc: CncView | None = None) -> dict[str, str]:
+    """Where each cutting condition of this tick comes from (the cycle record's
+    inputs.sources): cnc, program NAME, job, plc or config."""
+    src = cfg.cutting.source
+    if src == "cnc":
+        return {"speed_rpm": "cnc", "feed_mm_rev": "cnc", "doc_mm": _cnc_doc(cfg, job, cnc)[1]}
+    name = {"plc": "plc", "command": "job" if job is not None else "config"}.get(src, "config")
+    return dict.fromkeys(("speed_rpm", "doc_mm", "feed_mm_rev"), name)
+
+
 def cutting_conditions(cfg: Config, view: SignalView,
-                       job: Mapping[str, float] | None) -> Conditions:
-    """S, a_p and f as the configured source says: the PLC's signals, the last job
-    command, or the configuration's fixed values."""
+                       job: Mapping[str, float] | None,
+                       cnc: CncView | None = None) -> Conditions:
+    """S, a_p and f as the configured source says: the PLC's signals, the CNC bridge (S and
+    f; the DOC of the active program, the job's or the config's), the last job command, or
+    the configuration's fixed values."""
     c = cfg.cutting
     sig = cfg.controller.signals
     default = {"speed_rpm": c.speed_rpm, "doc_mm": c.doc_mm, "feed_mm_rev": c.feed_mm_rev}
+    if c.source == "cnc":
+        # the bridge's values as the link judged them: unknown when stale or refused
+        return {"speed_rpm": cnc.speed_rpm if cnc is not None else None,
+                "doc_mm": _cnc_doc(cfg, job, cnc)[0],
+                "feed_mm_rev": cnc.feed_mm_rev if cnc is not None else None}
     if c.source == "plc":
         # a stopped spindle reads 0: no cutting conditions, not conditions of 0
         return {
@@ -84,6 +116,9 @@ class DecisionContext:
     im: Mapping[str, tuple[float, tuple[float, ...]]]
     over_temperature: str | None  # the over-temperature rule's reason while active
     storage_error: str | None  # the state database's write error, while failing
+    # where each condition came from ([cutting] source; condition_sources)
+    condition_sources: Mapping[str, str] = field(default_factory=dict)
+    cnc: CncView | None = None  # the CNC bridge's values this tick (source "cnc")
 
 
 @dataclass(frozen=True)
@@ -148,10 +183,13 @@ class Decider:
         # "motion unknown" is said after the decision's own reasons (the fallback first)
         reasons = [why] if why and not ctx.motion_unknown else []
         after = [why] if why and ctx.motion_unknown else []
-        sources = {"conditions": {"command": "job command", "plc": "PLC"}.get(
+        sources = {"conditions": {"command": "job command", "plc": "PLC", "cnc": "CNC"}.get(
             self.cfg.cutting.source, "config")}
+        if self.cfg.cutting.source == "cnc" and ctx.cnc is not None and ctx.cnc.problem:
+            # announced: the fallback says why the CNC's conditions are unknown
+            reasons.append(f"CNC: {ctx.cnc.problem}: cutting conditions unknown")
         spindle_stopped = (any(v is None for v in cond.values())
-                           and self._spindle_stopped(view))
+                           and self._spindle_stopped(view, ctx))
         if spindle_stopped and ctx.last_conditions is not None:
             # a stopped spindle is not a sensor fault: the guideways are as the last cut
             # left them, so the decision is taken for the conditions of that cut
@@ -160,6 +198,8 @@ class Decider:
             reasons.append("spindle stopped: conditions of the last cut (" + ", ".join(
                 f"{k} {v:g}" for k, v in cond.items() if v is not None) + ")")
         inputs: dict[str, Any] = {"conditions": cond}
+        if ctx.condition_sources:
+            inputs["sources"] = dict(ctx.condition_sources)
         model_ids = {k: v.get("identity") for k, v in models.versions().items()}
         if spindle_stopped and ctx.last_conditions is None:
             # no cut seen since the start: nothing to decide with, and nothing wrong
@@ -190,9 +230,12 @@ class Decider:
         return DecisionRecord(chosen, inputs, sources, reasons, shadow,
                               alarms=tuple(smart.alarms), trust=smart.trust, view=shown)
 
-    def _spindle_stopped(self, view: SignalView) -> bool:
+    def _spindle_stopped(self, view: SignalView, ctx: DecisionContext) -> bool:
         """The PLC's conditions read good and fresh (a 0 among them is a stopped spindle),
-        rather than unknown because a signal failed."""
+        rather than unknown because a signal failed; with the CNC as the source, the bridge
+        read the spindle good at 0."""
+        if self.cfg.cutting.source == "cnc":
+            return bool(ctx.cnc is not None and ctx.cnc.spindle_stopped)
         if self.cfg.cutting.source != "plc":
             return False
         sig = self.cfg.controller.signals
@@ -246,8 +289,8 @@ class Decider:
         key = conditions_key(cond)
         im_used: dict[str, tuple[float, bool]] = {}
         implausible: list[str] = []
-        source = {"command": "job command", "plc": "PLC"}.get(self.cfg.cutting.source,
-                                                               "configured")
+        source = {"command": "job command", "plc": "PLC", "cnc": "CNC"}.get(
+            self.cfg.cutting.source, "configured")
         for axis, (_f_dry, i_dry) in per_axis.items():
             im = ctx.im.get(axis)
             measured = im is not None and im[1] == key

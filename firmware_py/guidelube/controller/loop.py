@@ -117,7 +117,7 @@ class Controller:
         self.low_level: LowLevelSupervisor = self.supervisors.get(LowLevelSupervisor)
         self.decider = Decider(config, self.trust, self.supervisors.plausibility)
         self.persistence = CyclePersistence(config, clock, store, self.supervisors)
-        self.observer = MachineObserver(config)
+        self.observer = MachineObserver(config, config_dir)
         self.cutting = self.observer.cutting
         self.im = self.observer.im  # per axis: (IM, the conditions it was measured under)
         self.cycle = LubricationCycle(config.control)
@@ -269,7 +269,8 @@ class Controller:
     # -- signals ------------------------------------------------------------------------
     def conditions(self, now: float | None = None) -> dict[str, float | None]:
         """This tick's cutting conditions (decider.cutting_conditions)."""
-        return self.observer.conditions(self.signals, self.job)
+        return self.observer.conditions(self.signals, self.job,
+                                        self.clock.time() if now is None else now)
 
     def _make_poll(self, now: float) -> Poll:
         sig = self.sig
@@ -331,9 +332,11 @@ class Controller:
         ctx = DecisionContext(
             mode=self.mode, mono=mono, lubricate=lube, lubricate_why=why,
             motion_unknown=self.idle.motion_unknown, moving_since=self.idle.moving_since,
-            conditions=self.conditions(), last_conditions=self.observer.last_conditions, im=self.im,
+            conditions=self.conditions(now), last_conditions=self.observer.last_conditions,
+            im=self.im,
             over_temperature=self.overtemp.reason if self.overtemp.active else None,
-            storage_error=self.store.write_error)
+            storage_error=self.store.write_error,
+            condition_sources=self.observer.sources(self.job), cnc=self.observer.cnc)
         record = self.decider.decide(self.signals, self.models, ctx)
         for code, message in record.alarms:
             if message is None:

@@ -11,10 +11,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 
 from guidelube.config import Config
 from guidelube.controller.cutting import CuttingTracker, CutWindow
-from guidelube.controller.decider import Conditions, conditions_key, cutting_conditions
+from guidelube.cnc.link import CncView
+from guidelube.controller.decider import (
+    Conditions,
+    condition_sources,
+    conditions_key,
+    cutting_conditions,
+)
 from guidelube.signals import SignalView
 
 
@@ -30,8 +37,10 @@ class Observed:
 
 
 class MachineObserver:
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, config_dir: Path | None = None) -> None:
         self.cfg = cfg
+        self.config_dir = config_dir or Path.cwd()
+        self.cnc: CncView | None = None  # the CNC bridge's values, last read
         cut = cfg.cutting
         self.cutting = CuttingTracker(cut.detect_current_a, cut.detect_min_s, cut.spike_max_s)
         # per axis: (IM, the conditions it was measured under)
@@ -55,9 +64,20 @@ class MachineObserver:
             moving = plc
         return Observed(z, x, spindle, moving, window)
 
-    def conditions(self, view: SignalView, job: Mapping[str, float] | None) -> Conditions:
-        """This tick's cutting conditions (decider.cutting_conditions)."""
-        return cutting_conditions(self.cfg, view, job)
+    def conditions(self, view: SignalView, job: Mapping[str, float] | None,
+                   now: float | None = None) -> Conditions:
+        """This tick's cutting conditions (decider.cutting_conditions). With the CNC as
+        the source, the bridge's link file is read and judged at wall time `now`."""
+        if self.cfg.cutting.source == "cnc" and self.cfg.cnc is not None and now is not None:
+            from guidelube.cnc import link
+
+            self.cnc = link.read(link.path_for(self.cfg, self.config_dir), now,
+                                 self.cfg.cnc.stale_after_s)
+        return cutting_conditions(self.cfg, view, job, self.cnc)
+
+    def sources(self, job: Mapping[str, float] | None) -> dict[str, str]:
+        """Where each of this tick's conditions came from (decider.condition_sources)."""
+        return condition_sources(self.cfg, job, self.cnc)
 
     def remember(self, cond: Conditions) -> None:
         """Keep the conditions when they are complete (for a spindle that stops)."""
