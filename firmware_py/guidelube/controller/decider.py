@@ -18,6 +18,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from guidelube.cnc.link import CncView
 from guidelube.config import Config
 from guidelube.controller.models import ModelSet
 from guidelube.controller.supervisors import (
@@ -32,7 +33,6 @@ from guidelube.core.control_law import (
     ordinary_decision,
     resolve_friction_margin,
 )
-from guidelube.cnc.link import CncView
 from guidelube.errors import InputError
 from guidelube.signals import SignalView
 

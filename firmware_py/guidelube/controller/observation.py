@@ -13,9 +13,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from guidelube.cnc.link import CncView
 from guidelube.config import Config
 from guidelube.controller.cutting import CuttingTracker, CutWindow
-from guidelube.cnc.link import CncView
 from guidelube.controller.decider import (
     Conditions,
     condition_sources,
