@@ -50,10 +50,24 @@ def test_runtime_install_brings_no_scipy_matplotlib_or_scikit_fuzzy():
     assert not closure & FORBIDDEN, closure & FORBIDDEN
 
 
-def test_edge_package_has_no_extras_and_no_tools_requirement():
+# the optional extras DESIGN.md names, each for a separate process or an opt-in feature
+EDGE_EXTRAS = {"sparkplug": {"protobuf"}, "opcua": {"asyncua", "defusedxml"},
+               "mtconnect": {"defusedxml"}}
+
+
+def test_edge_package_has_only_the_named_extras_and_no_tools_requirement():
     reqs = [Requirement(r) for r in metadata.requires("guidelube") or []]
-    assert all(r.marker is None for r in reqs), [str(r) for r in reqs if r.marker]
+    base = [r for r in reqs if r.marker is None]
+    extras: dict[str, set[str]] = {}
+    for r in reqs:
+        if r.marker is not None:
+            m = re.search(r'extra == "([^"]+)"', str(r.marker))
+            assert m, str(r)
+            extras.setdefault(m.group(1), set()).add(_norm(r.name))
+    assert extras == EDGE_EXTRAS, extras
     assert not {_norm(r.name) for r in reqs} & (FORBIDDEN | {"guidelube-tools"})
+    # the runtime itself pulls none of the extras' libraries
+    assert not {_norm(r.name) for r in base} & {"protobuf", "asyncua", "defusedxml"}
 
 
 def test_tools_distribution_declares_what_scikit_fuzzy_forgets_and_pins_the_edge_release():

@@ -60,7 +60,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse, whose usage errors are fatal lines like every other (priority 3 under the
     journal)."""
 
-    def error(self, message: str) -> Any:  # type: ignore[override]
+    def error(self, message: str) -> Any:
         from guidelube.logsetup import stream_is_journal
 
         if stream_is_journal(sys.stderr):

@@ -127,12 +127,12 @@ class Bridge:
                 self.source.close()
             except Exception:  # noqa: BLE001 - closing a dead session
                 pass
-            doc = {"time": now, "ok": False, "problem": str(exc)[:200]}
-            self._say(doc["problem"])
-            self._write(doc)
+            problem = str(exc)[:200]
+            self._say(problem)
+            self._write({"time": now, "ok": False, "problem": problem})
             return
         doc = document(sample, dict(self.cfg.programs), now)
-        self._say(doc["problem"] if not doc["ok"] else None)
+        self._say(None if doc["ok"] else str(doc["problem"]))
         self._write(doc)
         self.samples += 1
 

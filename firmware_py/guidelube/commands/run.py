@@ -322,7 +322,7 @@ def _start_scada(cfg: Any, ctl: Any, db: str | Path, clock: Any, hmi: Any | None
 
     log = logging.getLogger("guidelube.scada")
     box = _snapshots(ctl, hmi)
-    server = ScadaServer(cfg.scada, box.latest, db, low_ml=cfg.pump.reservoir_low_ml,
+    server = ScadaServer(cfg.scada, box.latest, Path(db), low_ml=cfg.pump.reservoir_low_ml,
                          wall=clock.time)
     now = clock.time()
     try:

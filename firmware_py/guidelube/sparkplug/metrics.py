@@ -17,7 +17,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from guidelube.sparkplug import sparkplug_b_pb2 as pb
+from guidelube.sparkplug import sparkplug_b_pb2 as _pb
+
+pb: Any = _pb  # protoc's module: its classes are made at import
 
 # Sparkplug 3.0 datatypes (section 6.4.16)
 INT32, INT64, UINT64, DOUBLE, BOOLEAN, STRING = 3, 4, 8, 10, 11, 12

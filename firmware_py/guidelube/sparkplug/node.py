@@ -146,13 +146,13 @@ class SparkplugNode:
         doc["signals"] = {}
         for role, name in self._roles.items():
             s = sigs.get(name) if name else None
-            good = isinstance(s, Mapping) and s.get("quality") == "good"
-            doc["signals"][role] = s.get("value") if good else None
+            doc["signals"][role] = (s.get("value") if isinstance(s, Mapping)
+                                    and s.get("quality") == "good" else None)
         doc["temperatures"] = {}
         for name in self._temps:
             s = sigs.get(name)
-            good = isinstance(s, Mapping) and s.get("quality") == "good"
-            doc["temperatures"][name] = s.get("value") if good else None
+            doc["temperatures"][name] = (s.get("value") if isinstance(s, Mapping)
+                                         and s.get("quality") == "good" else None)
         doc["ratio"] = (snap or {}).get("ratio")
         doc["models"] = (snap or {}).get("models")
         doc["software"] = __version__
@@ -194,10 +194,13 @@ class SparkplugNode:
         bdseq = self.bdseq.advance()
         v5 = self.cfg.protocol == "5"
         client_id = f"guidelube-spb-{self.group}-{self.node}"[:128]
-        client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id,
-                             protocol=MQTTProtocolVersion.MQTTv5 if v5 else
-                             MQTTProtocolVersion.MQTTv311, reconnect_on_failure=False,
-                             **({} if v5 else {"clean_session": True}))
+        if v5:
+            client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id,
+                                 protocol=MQTTProtocolVersion.MQTTv5, reconnect_on_failure=False)
+        else:
+            client = mqtt.Client(CallbackAPIVersion.VERSION2, client_id=client_id,
+                                 clean_session=True, protocol=MQTTProtocolVersion.MQTTv311,
+                                 reconnect_on_failure=False)
         secure(client, self.cfg, self._password)
         client.will_set(topic(self.group, "NDEATH", self.node),
                         spm.death(bdseq=bdseq, timestamp_ms=self._ms()), qos=1, retain=False)
@@ -326,10 +329,10 @@ class SparkplugNode:
 
     def _on_message(self, client: mqtt.Client, userdata: Any, msg: mqtt.MQTTMessage) -> None:
         if msg.topic.startswith(f"{NAMESPACE}/STATE/"):
-            self._on_host_state(msg.payload)
+            self._on_host_state(bytes(msg.payload))
             return
         try:
-            payload = spm.decode(msg.payload)
+            payload = spm.decode(bytes(msg.payload))
         except ValueError as exc:
             log.warning("sparkplug: NCMD refused: %s", exc)
             return
