@@ -396,7 +396,7 @@ def test_write_to_an_input_and_unknown_names_are_refused(served):
         io.read(["nope"])
 
 
-def test_arm_watchdog_writes_time_then_mask_and_fails_unless_the_status_shows_running(served):
+def test_arm_watchdog_writes_time_mask_then_a_new_trigger_and_fails_unless_the_status_shows_running(served):
     # pymodbus's plain server keeps WD_RUNNING at 0: the coupler's behaviour is the
     # simulator's (test_io_profiles_sim); here, what is written and what is checked
     dev = ServedDevice()
@@ -412,11 +412,12 @@ def test_arm_watchdog_writes_time_then_mask_and_fails_unless_the_status_shows_ru
     served.ios.append(io)
     reports = {r.device: r for r in io.arm_watchdog()}
     assert reports["node"].status == "failed", reports["node"]
-    assert (dev.holding[4096], dev.holding[4097]) == (50, 65535)
+    assert (dev.holding[4096], dev.holding[4097]) == (50, 0x0020)
+    assert dev.holding[4099] not in (0, None)  # the trigger is what starts it
     assert 4103 not in dev.holding  # WD_RESTART is no way to start it
     assert reports["node"].detail == (
         "watchdog status register 4102 reads 0, expected 1 (running) after writing "
-        "register 4096, then register 4097"
+        "register 4096, then register 4097, then the trigger register 4099"
     )
     assert reports["adam"].status == "manual" and "ADAM.NET" in reports["adam"].detail
 
@@ -498,12 +499,14 @@ def test_waveform_that_does_not_fit_one_request_is_refused():
 
 def test_arm_watchdog_after_a_restart_accepts_one_already_running_with_our_time(served):
     # a running WAGO watchdog refuses changes to its mask: writes would fail
-    dev = ServedDevice(holding={4102: 1, 4096: 100}, read_only={("h", 4097), ("h", 4096)})
+    dev = ServedDevice(holding={4102: 1, 4096: 100, 4097: 0x0020, 4099: 7},
+                       read_only={("h", 4097), ("h", 4096)})
     srv = served({1: dev})
     io, _ = make_io(srv.port, {"node": {"device_id": 1, "profile": "wago-750-352-lube"}}, {"pump_relay": {"device": "node", "group": "relay", "channel": 0}})
     served.ios.append(io)
     (report,) = io.arm_watchdog()
     assert report.status == "armed" and "already running with timeout 10 s" in report.detail
+    assert dev.holding[4099] not in (0, 7)  # kept alive by a new trigger value, not the old
 
 
 def test_an_off_write_goes_between_a_silent_devices_retries_not_after_them(served):

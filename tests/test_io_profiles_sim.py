@@ -1,9 +1,11 @@
 """The corrected device profiles against the simulator's modules, which behave as the manuals
 say (issue 14): the adapter on one side, the simulator on the other, one SimulatedClock.
 
-- WAGO 750-352: the watchdog armed time-then-mask drops the outputs when the master is silent;
-  the old sequence (mask first, then WD_RESTART) never starts it and the arming says so; a
-  run-out watchdog is restarted by the next ON write.
+- WAGO 750-352 (the simulator emulates its watchdog from the manual's table, sim/wago.py):
+  armed time, mask, then a new trigger value, it reads running and drops the outputs when
+  the box is silent, even while another master polls the coupler; the old sequences never
+  start it and the arming says so; after a time-out the coupler answers exception 4 and the
+  next poll or ON write restarts it; a module restart is armed again by the next poll.
 - 4-20 mA loops (NAMUR NE 43): an open loop on a WAGO 750-455 (0x0003) is a loop_fault, not
   4.0 mA; below 3.6 mA or above 21 mA on any 4-20 mA input is a loop_fault; the thresholds
   are per signal.
@@ -90,16 +92,17 @@ def adapter(sim: SimServer, clock: SimulatedClock) -> Iterator[ConditionedIO]:
 
 
 # ---- WAGO 750-352 watchdog ------------------------------------------------------------------
-def test_wago_watchdog_armed_time_then_mask_drops_the_relay_when_polling_stops(
+def test_wago_watchdog_armed_time_mask_trigger_drops_the_relay_when_polling_stops(
     sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
 ) -> None:
     (report,) = [r for r in adapter.arm_watchdog() if r.device == "node"]
     assert report.status == "armed", report
     assert sim.state()["watchdogs"]["node"]["state"] == "running"
     assert adapter.watchdog_state("node") == "running"
+    assert adapter.watchdog_status()["node"].armed
     assert adapter.write_coil("pump_relay", True).ok
     clock.advance(4.0)
-    adapter.read_all(force=True)  # a read retriggers it (mask: function codes 1-16)
+    adapter.read_all(force=True)  # each poll writes a new trigger value: that feeds it
     clock.advance(4.0)
     assert sim.state()["values"]["pump_relay"] is True
     clock.advance(30.0)
@@ -136,10 +139,12 @@ def test_an_on_write_after_a_time_out_restarts_the_watchdog_and_switches_the_rel
 
 
 def wrong_wago_site_profile(tmp_path: Path) -> Path:
-    """The profile as it was: mask written before the time, then 1 to WD_RESTART."""
+    """The profile as it was: mask written before the time, then 1 to WD_RESTART, and
+    nothing written to the trigger register (the box of that round ignored it)."""
     data = json.loads((profile_dir() / "wago-750-352-lube.json").read_text())
     wd = data["watchdog"]
     wd["before"] = wd.pop("after")
+    del wd["trigger_address"]
     wd["after"] = [{"function": "holding_register", "address": 4103, "value": 1,
                     "what": "WD_RESTART 0x1007: start", "verify": False}]
     del wd["clear"], wd["restart"]
@@ -167,6 +172,70 @@ def test_a_site_profile_with_the_old_sequence_fails_at_the_watchdog_and_never_ar
         assert io.write_coil("pump_relay", True).ok
         clock.advance(60.0)  # silent: nothing drops the relay
         assert sim.state()["values"]["pump_relay"] is True
+    finally:
+        io.close()
+
+
+def test_another_master_polling_the_coupler_does_not_keep_its_watchdog_alive(
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
+) -> None:
+    from pymodbus.client import ModbusTcpClient
+
+    adapter.arm_watchdog()
+    assert adapter.write_coil("pump_relay", True).ok
+    scada = ModbusTcpClient("127.0.0.1", port=sim.port)
+    assert scada.connect()
+    try:
+        for _ in range(20):  # an HMI reading the coupler every second, the box silent
+            clock.advance(1.0)
+            assert not scada.read_coils(512, count=2, device_id=3).isError() or (
+                sim.state()["watchdogs"]["node"]["state"] == "run out")
+            scada.read_input_registers(0, count=8, device_id=3)
+            scada.read_holding_registers(0x1006, count=1, device_id=3)
+    finally:
+        scada.close()
+    st = sim.state()
+    assert st["values"]["pump_relay"] is False and st["watchdogs"]["node"]["state"] == "run out"
+    assert st["pump_on_time_s"] == pytest.approx(5.0)
+
+
+def test_after_a_time_out_the_coupler_answers_exception_4_and_the_next_poll_restarts_it(
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
+) -> None:
+    adapter.arm_watchdog()
+    clock.advance(30.0)  # the box stalled past the time-out
+    first = adapter.read_all(force=True)
+    assert first["ambient_temp"].quality is Quality.exception
+    assert "exception 4" in first["ambient_temp"].detail
+    # the same poll's check found it run out and restarted it
+    assert adapter.watchdog_status()["node"].armed
+    assert "restarted" in adapter.watchdog_status()["node"].detail
+    clock.advance(1.0)
+    assert adapter.read_all(force=True)["ambient_temp"].ok
+    assert sim.state()["watchdogs"]["node"]["state"] == "running"
+
+
+def test_a_module_restart_is_armed_again_by_the_next_poll(
+    sim: SimServer, adapter: ConditionedIO, clock: SimulatedClock
+) -> None:
+    adapter.arm_watchdog()
+    sim.inject("module-restart:node")
+    assert sim.state()["watchdogs"]["node"]["state"] == "off"
+    clock.advance(1.0)
+    adapter.read_all(force=True)
+    status = adapter.watchdog_status()["node"]
+    assert status.armed and "armed again" in status.detail, status
+    assert sim.state()["watchdogs"]["node"]["state"] == "running"
+
+
+def test_a_watchdog_whose_arming_failed_is_reported_not_armed() -> None:
+    # nothing answers on this port: arming fails, and the status says so, never armed
+    io = open_inputs(IoConfig.model_validate(io_dict(1)), SimulatedClock())
+    try:
+        (report,) = [r for r in io.arm_watchdog() if r.device == "node"]
+        assert report.status == "failed"
+        status = io.watchdog_status()["node"]
+        assert not status.armed and status.state == "not_armed"
     finally:
         io.close()
 

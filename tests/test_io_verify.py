@@ -112,8 +112,10 @@ def site_profile(tmp_path: Path, pid: str, edit: object) -> str:
 
 
 def old_wago_sequence(data: dict) -> None:
+    # mask before time, then WD_RESTART; the trigger register never written
     wd = data["watchdog"]
     wd["before"] = wd.pop("after")
+    del wd["trigger_address"]
     wd["after"] = [{"function": "holding_register", "address": 4103, "value": 1,
                     "what": "WD_RESTART 0x1007: start", "verify": False}]
 
@@ -129,14 +131,11 @@ def test_the_old_wago_arming_sequence_fails_at_the_watchdog_block(
     line = site_profile(tmp_path, "wago-750-352-lube", old_wago_sequence)
     r = verify(box(tmp_path, sim, line), "--yes")
     assert r.returncode == 1, r.stdout + r.stderr
-    # how it fails depends on what the coupler holds: fresh, the mask-first order never
-    # starts it (status 0 after the writes); with a time left by an earlier run, the mask
-    # starts it and the time is then refused (exception 3). Either way: the watchdog block.
+    # the coupler starts only on a new trigger value: after these writes it reads 0
     assert re.search(
-        r"failed block wago-750-352-lube watchdog \(pump\): arming failed: (watchdog status "
+        r"failed block wago-750-352-lube watchdog \(pump\): arming failed: watchdog status "
         r"register 4102 reads 0, expected 1 \(running\) after writing register 4097, then "
-        r"register 4096, then register 4103|watchdog time: exception 3 \(illegal data value\) writing 10 to register "
-        r"4096)", r.stdout), r.stdout
+        r"register 4096, then register 4103", r.stdout), r.stdout
 
 
 def test_a_block_one_address_off_fails_at_that_block(sim: int, tmp_path: Path) -> None:

@@ -79,6 +79,10 @@ def test_adapter_arms_the_wago_watchdog_and_the_relay_drops_when_the_master_is_s
     st = sim.state()
     assert st["values"]["pump_relay"] is False and st["watchdog_trips"] == 1
     assert st["pump_on_time_s"] == pytest.approx(5.0 + 10.0)
+    # the run-out coupler answers exception 4; that poll's check restarts its watchdog
+    after = adapter.read_all(force=True)["pump_relay"]
+    assert after.value is None and "exception 4" in after.detail
+    assert adapter.watchdog_status()["pump"].armed
     assert adapter.read_all(force=True)["pump_relay"].value is False
 
 

@@ -61,6 +61,7 @@ def test_a_module_restart_drops_its_outputs_and_stops_its_watchdog():
         try:
             c.write_register(WD_TIME, 100, device_id=3)
             c.write_register(WD_MASK, 0xFFFF, device_id=3)
+            c.write_register(0x1003, 1, device_id=3)  # WD_TRIGGER: a new value starts it
             assert c.read_holding_registers(WD_STATUS, count=1, device_id=3).registers == [1]
             c.write_coil(0, True, device_id=3)
             c.write_coil(1, True, device_id=3)

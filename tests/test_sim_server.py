@@ -210,28 +210,32 @@ def wd_status(client: ModbusTcpClient) -> int:
     return int(client.read_holding_registers(WD_STATUS, count=1, device_id=3).registers[0])
 
 
-def test_the_profile_names_the_750_352_watchdog_registers() -> None:
+def test_the_profile_names_the_750_352_watchdog_registers_and_a_feed_only_mask() -> None:
     wd = load_profile("wago-750-352-lube").watchdog
     assert wd is not None and wd.settable
     assert (wd.timeout_address, wd.status_address, wd.trigger_address) == (
         WD_TIME, WD_STATUS, WD_TRIGGER)
     assert [w.address for w in wd.before] == [] and [w.address for w in wd.after] == [WD_MASK]
+    assert wd.after[0].value == 0x0020  # function 6 only: another master's reads do not feed it
     assert wd.restart is not None and (wd.restart.address, wd.restart.value) == (WD_RESTART, 1)
     assert wd.clear is not None and (wd.clear.address, wd.clear.value) == (WD_CLEAR, 0xAA55)
     assert (wd.status_active_value, wd.status_expired_value) == (1, 2)
 
 
-def test_watchdog_starts_when_the_mask_follows_the_time_and_drops_the_relay_on_silence(
+def test_watchdog_starts_only_on_a_changed_non_zero_trigger_after_time_and_mask_and_drops_the_relay(
     sim: SimServer, client: ModbusTcpClient, clock: SimulatedClock
 ) -> None:
     assert wd_status(client) == 0
     client.write_register(WD_TIME, 50, device_id=3)  # 50 x 100 ms = 5 s
     assert wd_status(client) == 0  # the time alone does not start it
-    client.write_register(WD_MASK, 0xFFFF, device_id=3)
+    client.write_register(WD_MASK, 0x0020, device_id=3)
+    assert wd_status(client) == 0  # nor the mask (750-341 6.5.1.1: the trigger does)
+    client.write_register(WD_TRIGGER, 1, device_id=3)
     assert wd_status(client) == 1
     client.write_coil(0, True, device_id=3)
-    for _ in range(10):  # a master polling every 2 s keeps it on
+    for n in range(10):  # a master writing a new trigger value every 2 s keeps it on
         clock.advance(2.0)
+        client.write_register(WD_TRIGGER, 2 + n, device_id=3)
         assert client.read_coils(0, count=1, device_id=3).bits[0]
     clock.advance(12.0)  # silence longer than 5 s
     st = sim.state()
@@ -240,16 +244,41 @@ def test_watchdog_starts_when_the_mask_follows_the_time_and_drops_the_relay_on_s
     # dropped at the deadline, not when the next request came
     assert st["pump_on_time_s"] == pytest.approx(20.0 + 5.0)
     assert wd_status(client) == 2
-    assert not client.read_coils(0, count=1, device_id=3).bits[0]
 
 
-def test_the_old_arming_order_never_starts_the_watchdog(
+def test_only_the_function_codes_in_the_mask_retrigger_it_so_another_masters_reads_do_not(
     sim: SimServer, client: ModbusTcpClient, clock: SimulatedClock
 ) -> None:
-    # what the profile used to write: the mask before the time, then 1 to 0x1007
+    # the power-up mask 0xFFFF: any master's reads keep it alive
+    client.write_register(WD_TIME, 30, device_id=3)
+    client.write_register(WD_TRIGGER, 1, device_id=3)
+    for _ in range(10):
+        clock.advance(2.0)
+        client.read_discrete_inputs(0, count=8, device_id=3)
+    assert wd_status(client) == 1
+    client.write_register(WD_CLEAR, 0xAA55, device_id=3)
+    # the box's mask, function 6 only: reads (functions 1-4) no longer retrigger it
+    client.write_register(WD_MASK, 0x0020, device_id=3)
+    client.write_register(WD_TRIGGER, 2, device_id=3)
+    client.write_coil(0, True, device_id=3)
+    for _ in range(3):
+        clock.advance(2.0)
+        client.read_discrete_inputs(0, count=8, device_id=3)
+        client.read_input_registers(0, count=4, device_id=3)
+    assert wd_status(client) == 2 and sim.state()["values"]["pump_relay"] is False
+
+
+def test_the_old_arming_orders_never_start_the_watchdog(
+    sim: SimServer, client: ModbusTcpClient, clock: SimulatedClock
+) -> None:
+    # what the profile wrote two rounds ago: the mask before the time, then 1 to 0x1007
     client.write_register(WD_MASK, 0xFFFF, device_id=3)
     client.write_register(WD_TIME, 30, device_id=3)
     client.write_register(WD_RESTART, 1, device_id=3)  # restarts only after a time-out
+    assert wd_status(client) == 0
+    # and the last round's: the time, then the mask (0xFFFF, the power-up value)
+    client.write_register(WD_TIME, 30, device_id=3)
+    client.write_register(WD_MASK, 0xFFFF, device_id=3)
     assert wd_status(client) == 0
     client.write_coil(0, True, device_id=3)
     clock.advance(60.0)  # and nothing more is ever asked
@@ -261,31 +290,36 @@ def test_a_running_watchdog_refuses_a_new_time_or_mask(
     sim: SimServer, client: ModbusTcpClient
 ) -> None:
     client.write_register(WD_TIME, 30, device_id=3)
-    client.write_register(WD_MASK, 0xFFFF, device_id=3)
+    client.write_register(WD_MASK, 0x0020, device_id=3)
+    client.write_register(WD_TRIGGER, 1, device_id=3)
     for address in (WD_TIME, WD_MASK):
         rr = client.write_register(address, 99, device_id=3)
         assert rr.isError() and rr.exception_code == 3
-    assert client.read_holding_registers(WD_TIME, count=2, device_id=3).registers == [30, 0xFFFF]
+    assert client.read_holding_registers(WD_TIME, count=2, device_id=3).registers == [30, 0x0020]
 
 
-def test_a_run_out_watchdog_holds_the_outputs_until_restarted_or_cleared(
+def test_a_run_out_watchdog_answers_exception_4_until_restarted_or_cleared(
     sim: SimServer, client: ModbusTcpClient, clock: SimulatedClock
 ) -> None:
     client.write_coil(0, True, device_id=3)
     client.write_register(WD_TIME, 30, device_id=3)  # 3 s
-    client.write_register(WD_MASK, 0xFFFF, device_id=3)  # starts it
+    client.write_register(WD_TRIGGER, 1, device_id=3)  # starts it
     clock.advance(60.0)
     st = sim.state()
     assert st["values"]["pump_relay"] is False and st["pump_on_time_s"] == pytest.approx(3.0)
-    client.write_coil(0, True, device_id=3)  # lost: the outputs are held at 0
+    # every request but the watchdog registers': exception 4 (slave device failure)
+    for rr in (client.write_coil(0, True, device_id=3),
+               client.read_coils(0, count=1, device_id=3),
+               client.read_input_registers(0, count=4, device_id=3)):
+        assert rr.isError() and rr.exception_code == 4
     assert sim.state()["values"]["pump_relay"] is False and wd_status(client) == 2
     client.write_register(WD_RESTART, 1, device_id=3)
     assert wd_status(client) == 1
-    client.write_coil(0, True, device_id=3)
+    assert not client.write_coil(0, True, device_id=3).isError()
     assert sim.state()["values"]["pump_relay"] is True
     clock.advance(4.0)  # silent again: runs out again
     assert wd_status(client) == 2 and sim.state()["values"]["pump_relay"] is False
-    client.write_register(WD_CLEAR, 0xAA55, device_id=3)  # stopped and cleared
+    client.write_register(WD_CLEAR, 0xAA55, device_id=3)  # stopped and the fault reset
     assert wd_status(client) == 0
     client.write_coil(0, True, device_id=3)
     clock.advance(60.0)

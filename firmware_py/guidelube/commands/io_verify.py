@@ -299,11 +299,17 @@ def _check_watchdogs(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out
                 time.sleep(wait)
                 state = io.watchdog_state(rep.device)
                 data["state_after"] = state
-                r = io.read([name], force=True)[name]
-                data["output_after"] = r.to_dict()
                 if state != "expired":
                     problems.append(f"after {wait:g} s of silence the watchdog is {state}, "
                                     "not run out")
+                # a run-out coupler answers exception 4 to everything but its watchdog
+                # registers: stopped (which resets the fault), the output reads what the
+                # time-out left, before anything switches it again
+                stopped = io.stop_watchdog(rep.device)
+                if stopped:
+                    problems.append(f"stopping the watchdog: {stopped}")
+                r = io.read([name], force=True)[name]
+                data["output_after"] = r.to_dict()
                 if not (r.ok and r.value is False):
                     problems.append(f"{name} still reads {r.value} ({r.quality}) after the "
                                     "time-out: the module did not drop it")

@@ -183,6 +183,12 @@ class ModbusIO:
             by_device.setdefault(sig.device, []).append(sig)
         for dev_name, sigs in by_device.items():
             self._poll_device(self._devices[dev_name], sigs)
+            wd = self._watchdogs.get(dev_name)
+            if wd is not None and wd.was_armed:
+                # checked first: a run-out one is restarted with a warning, not silently by
+                # the feed's new trigger value (which also resets the fault)
+                wd.check(now_mono)
+                self._log.report(f"watchdog feed {dev_name}", wd.feed() or None)
         # ages as of this call's start: a value refreshed by it is fresh, however long the
         # devices polled after it took (a timing-out one, a loaded box on a fast clock)
         return {n: self._current(n, now_mono) for n in names}

@@ -128,7 +128,8 @@ class ModuleWatchdog:
         if already:
             detail = f"already running with timeout {units * spec.timeout_unit_s:g} s (read back)"
         else:
-            detail = f"timeout {units * spec.timeout_unit_s:g} s set and read back"
+            detail = (f"timeout {units * spec.timeout_unit_s:g} s set and read back, started by "
+                      f"the trigger register {spec.trigger_address}")
         if self.found_expired:
             detail = ("had run out after the last stop (expected), cleared, "
                       + detail)
@@ -140,7 +141,10 @@ class ModuleWatchdog:
         status = self._read(spec.status_address)
         if isinstance(status, str):
             return status, False
-        if status == spec.status_active_value and self._holds(spec.timeout_address, units):
+        masks = [w for w in spec.after if w.address != spec.trigger_address]
+        if status == spec.status_active_value and self._holds(spec.timeout_address, units) and all(
+            self._holds(w.address, w.value) for w in masks
+        ):
             # running with our time and mask (the box restarted within the time-out): a
             # running watchdog refuses a new time or mask; a new trigger value keeps it
             problem = self._trigger_locked(spec)
@@ -166,7 +170,13 @@ class ModuleWatchdog:
             problem = self._write(address, value, verify)
             if problem:
                 return f"{_label(what)}: {problem}", False
+        if spec.trigger_address is not None:
+            problem = self._trigger_locked(spec)
+            if problem:
+                return problem, False
         order = ", then ".join(f"register {a}" for a, *_ in steps)
+        if spec.trigger_address is not None:
+            order += f", then the trigger register {spec.trigger_address}"
         got = self._read(spec.status_address)
         if isinstance(got, str):
             return got, False

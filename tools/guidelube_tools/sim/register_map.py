@@ -251,22 +251,8 @@ def _group_fill(profile: DeviceProfile, dm: DeviceMap) -> None:
             for i, w in enumerate(words_of):
                 dm.fill.setdefault(table, {})[addr + i] = w
         _ = gname
-    wd = profile.watchdog
-    if wd is not None:
-        regs = [
-            w
-            for w in (
-                wd.timeout_address, wd.safe_value_address, wd.status_address, wd.trigger_address
-            )
-            if w is not None
-        ]
-        writes = [*wd.before, *wd.after, *(w for w in (wd.clear, wd.restart) if w is not None)]
-        regs += [w.address for w in writes if w.function == "holding_register"]
-        for a in regs:
-            dm.add_address("h", a)
-        for w in writes:
-            if w.function == "coil":
-                dm.add_address("c", w.address)
+    # the watchdog's registers are the module emulation's, from its manual (server.py,
+    # wago.py), not the profile's: the profile is what is being checked
 
 
 def _linear(scale: float, offset: float) -> Callable[[float], float]:

@@ -44,6 +44,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from guidelube_tools.sim.faults import Fault, FaultSet, parse_fault
 from guidelube_tools.sim.lathe import LatheParams
 from guidelube_tools.sim.machine import Machine
+from guidelube_tools.sim.manuals import WAGO_750_352, manual_for
 from guidelube_tools.sim.pump import PumpParams
 from guidelube_tools.sim.register_map import (
     TABLE_OF_CODE,
@@ -53,6 +54,8 @@ from guidelube_tools.sim.register_map import (
     build_register_map,
 )
 from guidelube_tools.sim.schedule import Schedule
+from guidelube_tools.sim.wago import REGISTERS as WAGO_REGISTERS
+from guidelube_tools.sim.wago import WagoWatchdog
 
 log = logging.getLogger("guidelube.sim")
 
@@ -69,118 +72,18 @@ class SimError(GuidelubeError):
     """The simulator cannot start as asked (port taken, bad wiring, bad fault)."""
 
 
-class _Watchdog:
-    """The relay module's communication watchdog, as the WAGO 750-352 manual describes its
-    registers (the addresses come from the device's profile, the behaviour from the manual,
-    so a profile that arms it another way fails here as it would on the coupler):
-
-    - the time (0x1000, 100 ms units) and the function code mask (0x1001) can be written only
-      while it is stopped; writing the mask after a non-zero time starts it;
-    - a non-zero value written to the trigger register (0x1003), different from the last one,
-      starts it (clearing a run-out fault) or retriggers it;
-    - every request of a function code in the mask retriggers it;
-    - when the time passes without one it has run out: the outputs go to 0 and take no
-      writes until it is restarted (0x1007 = 1, which does nothing unless it has run out) or
-      stopped and cleared (0x1008 = 0xAA55 or 0x55AA);
-    - the status (0x1006) reads 0 stopped, 1 running, 2 run out.
-    """
-
-    OFF, RUNNING, EXPIRED = 0, 1, 2
-    _CLEAR_VALUES = (0xAA55, 0x55AA)
-
-    def __init__(self, dm: DeviceMap) -> None:
-        spec = dm.watchdog if dm.watchdog is not None and dm.watchdog.settable else None
-        self.spec = spec
-        self.units = 0
-        self.mask = 0
-        self.trigger = 0
-        self.state = self.OFF
-        self.deadline: float | None = None
-        self.trips = 0
-        self.mask_address: int | None = None
-        if spec is not None:
-            masks = [w.address for w in (*spec.before, *spec.after) if "mask" in w.what.lower()]
-            self.mask_address = masks[0] if masks else None
-
-    @property
-    def timeout_s(self) -> float:
-        unit = self.spec.timeout_unit_s if self.spec is not None else None
-        return self.units * (unit or 0.0)
-
-    @property
-    def armed(self) -> bool:
-        return self.state == self.RUNNING
-
-    @property
-    def expired(self) -> bool:
-        return self.state == self.EXPIRED
-
-    def _start(self, now: float) -> None:
-        self.state = self.RUNNING
-        self.deadline = now + self.timeout_s
-
-    def on_write(self, address: int, value: int, now: float) -> bool:
-        """Apply a write to a watchdog register; False when the module refuses it."""
-        spec = self.spec
-        if spec is None:
-            return True
-        if address == spec.timeout_address:
-            if self.state != self.OFF:
-                return False  # not writable while running or run out
-            self.units = value
-            return True
-        if address == self.mask_address:
-            if self.state != self.OFF:
-                return False
-            self.mask = value
-            if self.units > 0:
-                self._start(now)
-            return True
-        if address == spec.trigger_address:
-            changed = value != 0 and value != self.trigger
-            self.trigger = value
-            if changed and self.units > 0:
-                self._start(now)  # starts, retriggers, or resets a run-out fault
-            return True
-        if spec.restart is not None and address == spec.restart.address:
-            if value == 1 and self.state == self.EXPIRED:
-                self._start(now)
-            return True
-        if spec.clear is not None and address == spec.clear.address:
-            if value in self._CLEAR_VALUES:
-                self.state = self.OFF
-                self.deadline = None
-            return True
-        return True
-
-    def retriggers(self, func_code: int) -> bool:
-        return self.armed and 1 <= func_code <= 16 and bool(self.mask & (1 << (func_code - 1)))
-
-    def registers(self) -> dict[int, int]:
-        """The watchdog's registers as a read shows them."""
-        spec = self.spec
-        if spec is None:
-            return {}
-        out: dict[int, int] = {}
-        if spec.timeout_address is not None:
-            out[spec.timeout_address] = self.units
-        if self.mask_address is not None:
-            out[self.mask_address] = self.mask
-        if spec.trigger_address is not None:
-            out[spec.trigger_address] = self.trigger
-        if spec.status_address is not None:
-            out[spec.status_address] = self.state
-        if spec.restart is not None:
-            out[spec.restart.address] = 0
-        if spec.clear is not None:
-            out[spec.clear.address] = 0
-        return out
-
-    def status_word(self) -> int | None:
-        spec = self.spec
-        if spec is None or spec.status_address is None:
-            return None
-        return self.state
+def _watchdog_of(dm: DeviceMap) -> WagoWatchdog | None:
+    """The module's watchdog emulation, chosen by the module its profile names (vendor and
+    model) and built from that module's manual (sim/manuals.py, sim/wago.py), not from the
+    profile's registers: a profile that arms it another way fails here as on the module."""
+    if dm.profile is None:
+        return None
+    manual = manual_for(dm.profile.vendor, dm.profile.model)
+    if manual is WAGO_750_352:
+        for address in WAGO_REGISTERS:
+            dm.add_address("h", address)
+        return WagoWatchdog()
+    return None
 
 
 class SimServer:
@@ -224,7 +127,7 @@ class SimServer:
         self.tick_s = tick_s
         self._rng = random.Random(seed)
         self._coils: dict[str, dict[int, bool]] = {dm.name: {} for dm in self.maps}
-        self._watchdogs = {dm.name: _Watchdog(dm) for dm in self.maps}
+        self._watchdogs = {dm.name: _watchdog_of(dm) for dm in self.maps}
         self._relay_device = next((dm.name for dm in self.maps if dm.points_of("pump_relay")), None)
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -280,7 +183,7 @@ class SimServer:
 
     def _restart_module(self, dm: DeviceMap) -> None:
         """The module restarts (an event): outputs to 0, watchdog stopped and cleared."""
-        self._watchdogs[dm.name] = _Watchdog(dm)
+        self._watchdogs[dm.name] = _watchdog_of(dm)
         self._coils[dm.name].clear()
         for p in dm.points:
             if p.signal == "pump_relay":
@@ -318,7 +221,7 @@ class SimServer:
                     "trips": wd.trips,
                 }
                 for name, wd in self._watchdogs.items()
-                if wd.spec is not None
+                if wd is not None
             }
             st["requests"] = self.requests
             st["port"] = self.port
@@ -557,6 +460,11 @@ class SimServer:
             # a time-out clears the outputs before this request, whose write then meets a
             # run-out watchdog
             self._watchdog_trip(dm, now)
+            wd = self._watchdogs[dm.name]
+            if wd is not None and wd.refuses(table, address, count):
+                # a run-out coupler answers every request but those to its watchdog
+                # registers with exception 4 (750-341 manual 6.5.1.1)
+                return ExcCodes.DEVICE_FAILURE
             refused = False
             if values is not None:
                 refused = not self._apply_write(dm, table, address, values, now)
@@ -570,10 +478,7 @@ class SimServer:
 
     def _watchdog_trip(self, dm: DeviceMap, now: float) -> None:
         wd = self._watchdogs[dm.name]
-        if wd.armed and wd.deadline is not None and now > wd.deadline:
-            wd.trips += 1
-            wd.state = wd.EXPIRED
-            wd.deadline = None
+        if wd is not None and wd.tick(now):
             # every output of the module goes to 0 (the pump relay itself was dropped by the
             # machine at the deadline)
             self._coils[dm.name].clear()
@@ -584,10 +489,11 @@ class SimServer:
 
     def _watchdog_retrigger(self, dm: DeviceMap, now: float, func_code: int) -> None:
         wd = self._watchdogs[dm.name]
-        if wd.armed and wd.retriggers(func_code):
-            wd.deadline = now + wd.timeout_s
+        if wd is not None:
+            wd.on_request(func_code, now)
         if dm.name == self._relay_device:
-            self.machine.relay_deadline = wd.deadline if wd.armed else None
+            self.machine.relay_deadline = (
+                wd.deadline if wd is not None and wd.armed else None)
 
     def _apply_write(
         self, dm: DeviceMap, table: str, address: int, values: list[int] | list[bool], now: float
@@ -597,10 +503,10 @@ class SimServer:
         wd = self._watchdogs[dm.name]
         for i, v in enumerate(values):
             addr = address + i
-            if table == "h" and not wd.on_write(addr, int(v), now):
-                return False
-            if wd.expired and table in ("c", "h") and addr not in wd.registers():
-                continue  # a run-out watchdog holds the outputs at 0: the write is lost
+            if table == "h" and wd is not None and wd.is_watchdog_register(addr):
+                if not wd.on_write(addr, int(v), now):
+                    return False
+                continue
             if table == "c":
                 self._coils[dm.name][addr] = bool(v)
             for p in dm.points:
@@ -665,8 +571,9 @@ class SimServer:
         for (st_table, addr), sp in dm.statuses.items():
             if st_table == table:
                 _put(registers, addr - start, self._status_code(dm, sp, values))
-        if table == "h":
-            for addr, word in self._watchdogs[dm.name].registers().items():
+        wd = self._watchdogs[dm.name]
+        if table == "h" and wd is not None:
+            for addr, word in wd.registers().items():
                 _put(registers, addr - start, word)
 
     def _status_code(self, dm: DeviceMap, sp: StatusPoint, values: dict[str, Any]) -> int:
