@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import json
+import re
+from pathlib import Path
 
 import pytest
 from guidelube.config import load_config, parse_config
@@ -169,3 +171,23 @@ def test_malformed_profile_is_refused_with_where(tmp_path):
     bad["version"] = 99
     with pytest.raises(ProfileError, match="version 99 is not supported"):
         parse_profile(bad, "x.json")
+
+
+def test_a_pump_module_watchdog_longer_than_max_on_s_is_refused_naming_both_keys():
+    import tomllib
+
+    from guidelube.errors import ConfigError
+
+    data = tomllib.loads(
+        (Path(__file__).parent.parent / "tools/guidelube_tools/sim/sim_io.toml").read_text())
+    data["io"]["devices"]["pump"]["watchdog_timeout_s"] = 61.0
+    data["pump"] = {"max_on_s": 60.0}
+    with pytest.raises(ConfigError, match=re.escape(
+            "box.toml: [io.devices.pump] watchdog_timeout_s = 61: must be <= [pump] max_on_s "
+            "(60 s)")):
+        parse_config(data, source="box.toml")
+    data["io"]["devices"]["pump"]["watchdog_timeout_s"] = 60.0
+    assert parse_config(data, source="box.toml").io.devices["pump"].watchdog_timeout_s == 60.0
+    # a module that does not carry the pump relay is not bound by it
+    data["io"]["devices"]["ai"]["watchdog_timeout_s"] = 300.0
+    parse_config(data, source="box.toml")

@@ -54,14 +54,15 @@ def verify(cfg: Path, *args: str, stdin: str = "") -> subprocess.CompletedProces
     )
 
 
-def test_verify_passes_on_the_simulator_and_writes_both_reports(
+def test_verify_passes_on_the_simulator_when_the_engineer_confirms_and_writes_both_reports(
     sim: int, tmp_path: Path
 ) -> None:
     reports = tmp_path / "reports"
     reports.mkdir()
-    r = verify(box(tmp_path, sim), "--yes", "--with-pump", "--report", str(reports))
+    r = verify(box(tmp_path, sim), "--with-pump", "--report", str(reports), stdin="y\n" * 8)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert r.stdout.splitlines()[-1] == "PASS: 19 passed, 0 failed, 0 declined, 0 not checked"
+    assert r.stdout.splitlines()[-1] == (
+        "PASS: 19 passed, 0 unconfirmed, 0 failed, 0 declined, 0 not checked")
     (md,) = reports.glob("io-verify-*.md")
     (js,) = reports.glob("io-verify-*.json")
     report = json.loads(js.read_text())
@@ -79,6 +80,22 @@ def test_verify_passes_on_the_simulator_and_writes_both_reports(
     assert "result: **PASS**" in text and "| pump | pass | wago-750-352-lube watchdog |" in text
 
 
+def test_yes_reports_switching_seen_addressing_not_confirmed_as_its_own_state_not_a_pass(
+    sim: int, tmp_path: Path
+) -> None:
+    r = verify(box(tmp_path, sim), "--yes", "--with-pump", "--json")
+    assert r.returncode == 3, r.stdout + r.stderr
+    report = json.loads(r.stdout)
+    assert report["passed"] is False
+    assert report["counts"]["unconfirmed"] == 2 and report["counts"]["fail"] == 0
+    steps = {(s["kind"], s["name"]): s for s in report["steps"]}
+    for out in ("pump_relay", "alarm_output"):
+        assert steps[("output", out)]["status"] == "unconfirmed"
+        assert "switching seen, addressing not confirmed" in steps[("output", out)]["detail"]
+    text = verify(box(tmp_path, sim), "--yes").stdout
+    assert "UNCONFIRMED: 17 passed, 1 unconfirmed, 0 failed, 0 declined, 1 not checked" in text
+
+
 def test_piped_answers_are_the_confirmations_and_a_no_is_not_a_pass(
     sim: int, tmp_path: Path
 ) -> None:
@@ -87,7 +104,8 @@ def test_piped_answers_are_the_confirmations_and_a_no_is_not_a_pass(
     assert r.returncode == 1, r.stdout + r.stderr
     assert "Pulse alarm_output ON for 0.2 s? [y/N]" in r.stdout
     assert "Pulse pump_relay" not in r.stdout
-    assert r.stdout.splitlines()[-2] == "FAIL: 17 passed, 1 failed, 0 declined, 1 not checked"
+    assert r.stdout.splitlines()[-2] == (
+        "FAIL: 17 passed, 0 unconfirmed, 1 failed, 0 declined, 1 not checked")
     assert ("failed block wago-750-352-lube group relay (alarm_output): the engineer did not "
             "see it switch (no)") in r.stdout
 
@@ -186,3 +204,32 @@ def test_sigterm_inside_a_modbus_call_lets_it_finish_then_stops_with_outputs_off
     assert "(interrupted)" in out
     assert "pump_relay" in offs  # the finally switched the outputs off
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_vendor_set_watchdog_is_proven_by_silence_and_a_relay_still_on_fails_naming_the_setting(
+    tmp_path: Path,
+) -> None:
+    # the simulator's ADAM-6060 has no host idle watchdog set (nothing emulates ADAM.NET's
+    # setting): after the silence its relay still reads ON, and the check says what to set
+    io_toml = tmp_path / "io.toml"
+    p = SimProcess("--port", "0", "--profiles", "adam-6017,adam-6018,adam-6060",
+                   "--write-config", str(io_toml))
+    try:
+        assert p.line().startswith("serving Modbus TCP on 127.0.0.1:")
+        p.line()  # devices
+        text = io_toml.read_text()
+        text, n = re.subn(r"(?m)^(\[io\.devices\.adam-6060\]\n)", r"\1watchdog_timeout_s = 1.0\n",
+                          text)
+        assert n == 1, text
+        io_toml.write_text(text)
+        r = verify(io_toml, "--json", stdin="y\n" * 8)
+    finally:
+        assert p.stop() == 0
+    assert r.returncode == 1, r.stdout + r.stderr
+    steps = {(s["kind"], s["name"]): s for s in json.loads(r.stdout)["steps"]}
+    wd = steps[("watchdog", "adam-6060")]
+    assert wd["status"] == "fail", wd
+    assert wd["output_after"]["value"] is True and wd["waited_s"] == 2.5
+    assert "still reads ON" in wd["detail"] and "the module's watchdog is not set" in wd["detail"]
+    assert "ADAM.NET: enable the host idle (communication WDT) timeout" in wd["detail"]
+    assert "fail-safe value to OFF" in wd["detail"]

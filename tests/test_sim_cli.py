@@ -303,3 +303,52 @@ def test_sim_serves_where_the_wiring_says_unless_told_otherwise() -> None:
     ):
         _where(io(5021, 5022), ns())
     assert _where(IoConfig(), ns()) == ("127.0.0.1", 5020)
+
+
+def test_sim_config_resolves_profile_dir_against_the_config_file_and_write_config_keeps_it(
+    tmp_path: Path,
+) -> None:
+    """`[io] profile_dir = "profiles"` is the config file's neighbour, wherever the simulator
+    is started from (as `run` and `config check` read it); the written config names the
+    same directory, so a controller started from it reads the same site profile."""
+    import tomllib
+
+    from guidelube.io.profiles import profile_dir
+
+    box = tmp_path / "box"
+    (box / "profiles").mkdir(parents=True)
+    data = json.loads((profile_dir() / "adam-6060.json").read_text())
+    data["id"] = "acme-relay"
+    (box / "profiles" / "acme-relay.json").write_text(json.dumps(data))
+    (box / "box.toml").write_text(
+        '[io]\nprofile_dir = "profiles"\n'
+        '[io.buses.b]\ntype = "tcp"\nhost = "127.0.0.1"\nport = 5020\n'
+        '[io.devices.relays]\nbus = "b"\ndevice_id = 7\nprofile = "acme-relay"\n'
+        '[io.signals.pump_relay]\ndevice = "relays"\ngroup = "relay"\nchannel = 0\n'
+    )
+    written = tmp_path / "elsewhere" / "served.toml"
+    written.parent.mkdir()
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    proc = subprocess.Popen(
+        [str(GUIDELUBE), "sim", "--config", str(box / "box.toml"), "--port", "0",
+         "--write-config", str(written), "--json"],
+        cwd=elsewhere, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdin=subprocess.DEVNULL)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read() if proc.stderr else ""
+        assert json.loads(line)["ready"]["devices"] == {"relays": 7}
+        io = tomllib.loads(written.read_text())["io"]
+        assert Path(io["profile_dir"]) == (box / "profiles").resolve()
+        from guidelube.config import load_config
+
+        cfg = load_config(written)
+        assert cfg.io.profile("acme-relay").id == "acme-relay"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=15)
+        for f in (proc.stdout, proc.stderr):
+            if f is not None:
+                f.close()

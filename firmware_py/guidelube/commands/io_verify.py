@@ -15,7 +15,9 @@ say (docs/io.md, "Where each block comes from"):
 4. a report, Markdown and JSON (--report DIR), for the commissioning record.
 
 Every output is switched OFF on every path (end, error, Ctrl-C, SIGTERM). Exit 0 only when
-every step passed; a step the engineer declined, or that could not run, is not a pass.
+every step passed; a step the engineer declined, or that could not run, is not a pass (exit
+1). An output pulsed under --yes is "unconfirmed": it switched, but nobody saw what, so the
+addressing (ADAM 0- or 1-based) is not settled; a run whose only shortfall is that exits 3.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ MAX_PULSE_S = 1.0
 # the watchdog's test time and the wait for it: bounded, so the check ends by itself
 MAX_TEST_TIMEOUT_S = 30.0
 WAIT_MARGIN_S = 1.5
+# a vendor-set watchdog is tested with the device's own watchdog_timeout_s, up to this wait
+MAX_VENDOR_WAIT_S = 60.0
 
 
 def register(isub: Any) -> None:
@@ -44,7 +48,8 @@ def register(isub: Any) -> None:
         "signal raw and scaled with its quality; each output pulsed ON for at most 1 s after "
         "you confirm (the pump relay only with --with-pump); each Modbus watchdog armed and "
         "shown to drop its outputs when polling stops; a Markdown and JSON report. Exit 0 "
-        "only when every step passed.",
+        "only when every step passed; 3 when outputs switched under --yes but nobody "
+        "confirmed what they switched (addressing not confirmed); 1 otherwise.",
     )
     v.add_argument("--config", required=True, type=Path, metavar="FILE")
     v.add_argument("--yes", action="store_true",
@@ -67,6 +72,7 @@ class Step:
     name: str
     block: str  # the register block it checks, e.g. "wago-750-352-lube group relay"
     # "pass"; "fail"; "declined" (the engineer said no: not verified, the run fails);
+    # "unconfirmed" (switching seen under --yes, addressing not confirmed: not a pass);
     # "not_checked" (by design: the pump without --with-pump, a watchdog set with the
     # vendor's tool; listed, and the run may still pass)
     status: str
@@ -240,13 +246,21 @@ def _pulse_outputs(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out: 
             saw, seen = ask(f"Did {name} switch what it is wired to (lamp, contactor, pump)?")
             if not saw:
                 problems.append(f"the engineer did not see it switch ({seen})")
-        status = "fail" if problems else "pass"
-        detail = "; ".join(problems) or "read back ON, then OFF; seen switching (" + (
-            "confirmed by --yes, not observed" if seen == "--yes" else "confirmed") + ")"
+        if problems:
+            status, detail = "fail", "; ".join(problems)
+        elif seen == "--yes":
+            # the module switched something, but nobody looked at what: whether this is
+            # the output wired to it (ADAM 0- or 1-based addressing) is still open
+            status = "unconfirmed"
+            detail = ("read back ON, then OFF; switching seen, addressing not confirmed "
+                      "(--yes: nobody looked at what it switched)")
+        else:
+            status, detail = "pass", "read back ON, then OFF; seen switching (confirmed)"
         steps.append(Step("output", name, block, status, detail,
                           {"pulse_s": args.pulse, "on": on.to_dict() if on else None,
                            "off": off.to_dict() if off else None}, source))
-        print(f"  {'ok  ' if status == 'pass' else 'FAIL'} {name}: {detail}", file=out)
+        mark = {"pass": "ok  ", "unconfirmed": "??  "}.get(status, "FAIL")
+        print(f"  {mark} {name}: {detail}", file=out)
     return steps
 
 
@@ -260,9 +274,8 @@ def _check_watchdogs(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out
         block = f"{rep.profile} watchdog"
         source = (wd.source if wd is not None else "") or prof.source
         if rep.status == "manual":
-            steps.append(Step("watchdog", rep.device, block, "not_checked",
-                              f"set with the vendor's tool, not over Modbus: {rep.detail}",
-                              {}, source))
+            steps.append(_silence_test(cfg, io, args, ask, out, pump_signal, rep, block,
+                                       source))
             continue
         if rep.status != "armed":
             steps.append(Step("watchdog", rep.device, block, "fail",
@@ -331,6 +344,75 @@ def _check_watchdogs(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out
     return steps
 
 
+def _vendor_setting(profile: Any) -> str:
+    """What the user sets on a module whose watchdog the vendor's tool sets."""
+    if profile.vendor == "Advantech":
+        return ("in ADAM.NET: enable the host idle (communication WDT) timeout with a time <= "
+                "[io.devices] watchdog_timeout_s, and set the channel's fail-safe value to OFF")
+    if profile.vendor == "Moxa":
+        return ("in the ioLogik web console: enable the host connection watchdog with a "
+                "timeout <= [io.devices] watchdog_timeout_s, and set the channel's safe mode "
+                "to OFF")
+    return "the module's communication watchdog, with its outputs' safe value OFF"
+
+
+def _silence_test(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out: TextIO,
+                  pump_signal: str | None, rep: Any, block: str, source: str) -> Step:
+    """A watchdog set with the vendor's tool, proven by silence: an output ON, no request to
+    any module for the device's watchdog_timeout_s and a margin, then the output must read
+    OFF. The box cannot read that setting; only this shows it is there."""
+    dev_cfg = cfg.io.devices[rep.device]
+    profile = cfg.io.profile(rep.profile)
+    setting = _vendor_setting(profile)
+    timeout_s = dev_cfg.watchdog_timeout_s
+    outs = [n for n in _outputs(cfg, io) if cfg.io.signals[n].device == rep.device]
+    candidates = [n for n in outs if n != pump_signal] or (
+        [n for n in outs if n == pump_signal and args.with_pump])
+    if not candidates:
+        return Step("watchdog", rep.device, block, "not_checked",
+                    f"set with the vendor's tool ({setting}); no output of this module may "
+                    "be switched for the silence test (the pump relay needs --with-pump)",
+                    {}, source)
+    if timeout_s + WAIT_MARGIN_S > MAX_VENDOR_WAIT_S:
+        return Step("watchdog", rep.device, block, "not_checked",
+                    f"set with the vendor's tool ({setting}); watchdog_timeout_s = "
+                    f"{timeout_s:g} is longer than this check waits ({MAX_VENDOR_WAIT_S:g} s)",
+                    {}, source)
+    name = candidates[0]
+    ok, answer = ask(f"Switch {name} ON and stop polling: the watchdog set on {rep.device} "
+                     f"(watchdog_timeout_s = {timeout_s:g}) should drop it. Go?")
+    if not ok:
+        return Step("watchdog", rep.device, block, "declined",
+                    f"silence test not confirmed ({answer})", {}, source)
+    problems: list[str] = []
+    wait = timeout_s + WAIT_MARGIN_S
+    data: dict[str, Any] = {"output": name, "timeout_s": timeout_s, "waited_s": wait}
+    try:
+        on = io.write_coil(name, True)
+        if not on.ok:
+            problems.append(f"{name} ON not confirmed: {on.quality}: {on.detail}")
+        else:
+            time.sleep(wait)  # silence: no request to anyone
+            r = io.read([name], force=True)[name]
+            data["output_after"] = r.to_dict()
+            if not (r.ok and r.value is False):
+                problems.append(
+                    f"{name} still reads {_shown(r.value)} ({r.quality}) after {wait:g} s of "
+                    f"silence: the module's watchdog is not set; set it {setting}")
+    finally:
+        off = _switch(io, name, False)
+        if not off.ok:
+            problems.append(f"{name} OFF NOT confirmed: {off.detail}: switch it off at the "
+                            "cabinet")
+    status = "fail" if problems else "pass"
+    detail = "; ".join(problems) or (
+        f"set with the vendor's tool; {name} ON, polling stopped: the module dropped it "
+        f"within {wait:g} s")
+    print(f"  {'ok  ' if status == 'pass' else 'FAIL'} watchdog of {rep.device}: {detail}",
+          file=out)
+    return Step("watchdog", rep.device, block, status, detail, data, source)
+
+
 def _shown(value: Any) -> str:
     if value is None:
         return "-"
@@ -339,9 +421,23 @@ def _shown(value: Any) -> str:
     return f"{value:.6g}"
 
 
+STATUSES = ("pass", "unconfirmed", "fail", "declined", "not_checked")
+
+
 def _counts_text(counts: dict[str, int]) -> str:
-    return (f"{counts['pass']} passed, {counts['fail']} failed, {counts['declined']} declined, "
+    return (f"{counts['pass']} passed, {counts['unconfirmed']} unconfirmed, "
+            f"{counts['fail']} failed, {counts['declined']} declined, "
             f"{counts['not_checked']} not checked")
+
+
+def _verdict(report: dict[str, Any]) -> str:
+    if report["passed"]:
+        return "PASS"
+    counts = report["counts"]
+    if not report["interrupted"] and counts["unconfirmed"] and not (
+            counts["fail"] or counts["declined"]):
+        return "UNCONFIRMED"
+    return "FAIL"
 
 
 def render_markdown(report: dict[str, Any]) -> str:
@@ -351,7 +447,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         f"- config: `{report['config']}`",
         f"- started: {report['started']}, finished: {report['finished']}",
         f"- guidelube {report['version']}",
-        f"- result: **{'PASS' if report['passed'] else 'FAIL'}** "
+        f"- result: **{_verdict(report)}** "
         f"({_counts_text(report['counts'])})",
         "",
     ]
@@ -432,9 +528,9 @@ def run_verify(args: argparse.Namespace) -> int:
         io.close()
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
-    counts = {k: sum(1 for s in steps if s.status == k)
-              for k in ("pass", "fail", "declined", "not_checked")}
-    passed = not interrupted and counts["fail"] == 0 and counts["declined"] == 0 and bool(steps)
+    counts = {k: sum(1 for s in steps if s.status == k) for k in STATUSES}
+    passed = (not interrupted and counts["fail"] == 0 and counts["declined"] == 0
+              and counts["unconfirmed"] == 0 and bool(steps))
     report = {
         "format": "guidelube.io-verify",
         "version": __version__,
@@ -456,11 +552,15 @@ def run_verify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     else:
-        verdict = "PASS" if passed else "FAIL"
+        verdict = _verdict(report)
         print(f"{verdict}: {_counts_text(counts)}" + (" (interrupted)" if interrupted else ""))
         for s in steps:
             if s.status == "fail":
                 print(f"  failed block {s.block} ({s.name}): {s.detail}")
+            elif s.status == "unconfirmed":
+                print(f"  unconfirmed block {s.block} ({s.name}): {s.detail}")
     if interrupted:
         return 130
-    return 0 if passed else 1
+    if passed:
+        return 0
+    return 3 if _verdict(report) == "UNCONFIRMED" else 1

@@ -107,6 +107,25 @@ class Config(Section):
                 )
         return self
 
+    @model_validator(mode="after")
+    def _module_watchdog_within_max_on(self) -> Config:
+        # the module's watchdog is the last line when the box dies with the pump ON: a time
+        # longer than max_on_s would let the pump run past the limit the relay guard keeps
+        pump = self.io.signals.get(self.controller.signals.pump_relay)
+        if pump is None:
+            return self
+        dev = self.io.devices.get(pump.device)
+        if dev is not None and dev.watchdog_timeout_s > self.pump.max_on_s:
+            raise PydanticCustomError(
+                "watchdog_limit",
+                "[io.devices.{device}] watchdog_timeout_s = {timeout}: must be <= [pump] "
+                "max_on_s ({max_on} s): a box that dies with the pump ON would leave it ON "
+                "longer than it may run",
+                {"device": pump.device, "timeout": f"{dev.watchdog_timeout_s:g}",
+                 "max_on": f"{self.pump.max_on_s:g}"},
+            )
+        return self
+
 
 def format_validation_error(source: str, exc: ValidationError) -> str:
     """One line per problem: `file [section] key = value: reason`."""

@@ -114,13 +114,16 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run_sim)
 
 
-def _validate_io(section: dict[str, Any], source: str) -> Any:
+def _validate_io(section: dict[str, Any], source: str, config_dir: Path | None = None) -> Any:
+    """The [io] section validated as the controller does, `profile_dir` resolved against
+    the config file's directory (as `run` and `config check` resolve it)."""
     from guidelube.config import format_validation_error
     from guidelube.config.io import IoConfig
     from pydantic import ValidationError
 
+    context = {"config_dir": str(config_dir)} if config_dir is not None else None
     try:
-        return IoConfig.model_validate(section)
+        return IoConfig.model_validate(section, context=context)
     except ValidationError as exc:
         # reuse the config's one-line format, with the section in front
         msg = format_validation_error(source, exc)
@@ -151,7 +154,8 @@ def _load_io(path: Path | None) -> tuple[dict[str, Any], Any]:
     section = data.get("io")
     if not isinstance(section, dict):
         raise ConfigError(f"{source}: no [io] section: the simulator serves its wiring")
-    return section, _validate_io(section, source)
+    config_dir = path.resolve().parent if path is not None else None
+    return section, _validate_io(section, source, config_dir)
 
 
 def _where(io: Any, args: argparse.Namespace) -> tuple[str, int]:
@@ -191,6 +195,9 @@ def _write_config(
     from guidelube_tools.sim.wiring import io_to_toml
 
     out = copy.deepcopy(io_dict)
+    if io.site_profile_dir is not None:
+        # the written file lives elsewhere: its profile_dir must name the same directory
+        out["profile_dir"] = str(io.site_profile_dir)
     for name, bus in io.buses.items():
         if isinstance(bus, TcpBus) and (args.bus is None or name == args.bus) and port:
             out["buses"][name]["host"] = args.host

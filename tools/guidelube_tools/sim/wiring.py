@@ -152,5 +152,8 @@ def wiring_for_profiles(
 
 
 def io_to_toml(io: dict[str, Any], header: str = "") -> str:
-    """[io.buses.*], [io.devices.*], [io.signals.*] tables (flat values only)."""
-    return dumps({"io": {t: io[t] for t in ("buses", "devices", "signals")}}, header)
+    """[io] profile_dir (when set) and the [io.buses.*], [io.devices.*], [io.signals.*]
+    tables (flat values only)."""
+    out: dict[str, Any] = {k: io[k] for k in ("profile_dir",) if io.get(k) is not None}
+    out.update({t: io[t] for t in ("buses", "devices", "signals")})
+    return dumps({"io": out}, header)
