@@ -584,3 +584,33 @@ def test_a_value_read_in_this_poll_is_not_stale_however_long_the_other_devices_t
     # not refreshed since: stale as before
     io._poll_device = poll
     assert io.last()["a"].quality is Quality.stale
+
+
+def test_an_e1240_channel_in_ai_mode_1_has_no_burn_out_status_and_fails_the_range_check(served):
+    # mode 1 is 4-20 mA without burn-out detection: its AI status never says burn-out, so
+    # the profile's 4-20mA range (read with that status) wants mode 4
+    dev = ServedDevice(holding={24: 1, 25: 4})
+    srv = served({1: dev})
+    io, _ = make_io(
+        srv.port, {"moxa": {"device_id": 1, "profile": "moxa-e1240"}},
+        {"a": {"device": "moxa", "group": "ai", "channel": 0, "input_range": "4-20mA"},
+         "b": {"device": "moxa", "group": "ai", "channel": 1, "input_range": "4-20mA"}},
+    )
+    served.ios.append(io)
+    reports = {r.signal: r for r in io.check_ranges()}
+    assert reports["a"].status == "wrong"
+    assert reports["a"].detail == (
+        "the module's channel is set to 0x01 (a range this profile has no name for), the "
+        "config reads it as 4-20mA (code 0x04) (holding_register 24 = 0x01)")
+    assert reports["b"].status == "ok"
+
+
+def test_a_module_that_refuses_the_range_register_is_unreadable_and_its_values_stand(served):
+    # the 40201 type-code row is the ADAM-4000 family's: an ADAM-6017 may refuse it
+    srv = served({1: ServedDevice(invalid={("h", 200)}, holding={0: 40000})})
+    io, _ = make_io(srv.port, {"adam": {"device_id": 1, "profile": "adam-6017"}},
+                    {"a": {"device": "adam", "group": "ai", "channel": 0}})
+    served.ios.append(io)
+    (report,) = io.check_ranges()
+    assert report.status == "unreadable" and "exception 2" in report.detail, report
+    assert io.read_all(force=True)["a"].ok  # not confirmed is not a fault of the value

@@ -347,3 +347,34 @@ def test_io_profiles_with_a_config_lists_its_site_profiles_and_marks_them(tmp_pa
     assert by_id["acme-relay"]["site"] is True and by_id["adam-6060"]["site"] is False
     text = run("io", "profiles", "--config", str(cfg)).stdout
     assert f"acme-relay: Acme ADAM-6060 (site profile, {site.resolve()})" in text
+
+
+def test_config_check_says_what_to_set_on_a_module_whose_watchdog_only_its_vendor_tool_sets(
+    tmp_path: Path,
+) -> None:
+    import tomllib
+
+    from controller_support import toml_dumps
+
+    data = tomllib.loads(
+        (Path(__file__).parent.parent / "deploy" / "examples" / "sim.toml").read_text())
+    devices, signals = data["io"]["devices"], data["io"]["signals"]
+    devices["relays"] = {"bus": "sim", "device_id": 5, "profile": "adam-6060",
+                         "watchdog_timeout_s": 5}
+    devices["moxa"] = {"bus": "sim", "device_id": 6, "profile": "moxa-e1214"}
+    signals["pump_relay"] = {"device": "relays", "group": "relay", "channel": 0}
+    signals["alarm_output"] = {"device": "moxa", "group": "relay", "channel": 1}
+    cfg = tmp_path / "box.toml"
+    cfg.write_text(toml_dumps(data))
+    res = run("config", "check", str(cfg))
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert lines[0] == f"{cfg}: ok"
+    (adam,) = [n for n in lines if n.startswith("note: [io.devices.relays]")]
+    assert "(adam-6060) drives pump_relay" in adam
+    assert "in ADAM.NET: enable the host idle (communication WDT) timeout" in adam
+    assert "fail-safe value to OFF" in adam and "watchdog_timeout_s = 5" in adam
+    assert "no other Modbus master may poll this module" in adam
+    (moxa,) = [n for n in lines if n.startswith("note: [io.devices.moxa]")]
+    assert "drives alarm_output:" in moxa and "host connection watchdog" in moxa
+    assert "safe mode to OFF" in moxa

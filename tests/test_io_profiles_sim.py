@@ -386,7 +386,7 @@ def write_box(tmp_path: Path, io_extra: str = "") -> Path:
         '[io.devices.node]\nbus = "b"\nprofile = "wago-750-352-lube"\n'
         '[io.devices.mine]\nbus = "b"\ndevice_id = 7\nprofile = "acme-8ai"\n'
         '[io.signals.pump_relay]\ndevice = "node"\ngroup = "relay"\nchannel = 0\n'
-        '[io.signals.z_current]\ndevice = "mine"\nchannel = 5\ninput_range = "4-20mA"\n'
+        '[io.signals.z_current]\ndevice = "mine"\nchannel = 5\ninput_range = "0-20mA"\n'
     )
     return cfg
 
@@ -451,3 +451,69 @@ def test_a_site_profile_is_read_as_strictly_as_a_model_file(
     (site / "acme-8ai.json").write_text(text)
     with pytest.raises(ConfigError, match=message):
         load_config(write_box(tmp_path))
+
+
+# ---- module ranges, under/over-range codes ----------------------------------------------------
+def test_the_modules_range_codes_match_the_config_at_start(adapter: ConditionedIO) -> None:
+    reports = {r.signal: r for r in adapter.check_ranges()}
+    # ADAM type codes (40201..) and the E1240's AI mode (40025..), served from the manuals
+    assert reports["x_current"].status == "ok" and "0x0D" in reports["x_current"].detail
+    assert reports["temp_ta"].status == "ok" and "0x0F" in reports["temp_ta"].detail
+    assert reports["spindle_current"].status == "ok" and "holding_register 24 = 0x04" in (
+        reports["spindle_current"].detail)
+
+
+def test_a_channel_the_module_has_on_another_range_reads_out_of_range_not_a_value(
+    sim: SimServer, clock: SimulatedClock, tmp_path: Path
+) -> None:
+    # a site profile that says type K is code 0x0E (the manual's J): the module's 0x0F
+    # (K, as it is set) now disagrees with what the config reads it as
+    data = json.loads((profile_dir() / "adam-6018.json").read_text())
+    data["groups"]["tc"]["range_register"]["codes"].update(K=[14], J=[15])
+    site = tmp_path / "profiles"
+    site.mkdir()
+    (site / "adam-6018.json").write_text(json.dumps(data))
+    cfg = io_dict(sim.port)
+    cfg["profile_dir"] = str(site)
+    io = open_inputs(IoConfig.model_validate(cfg), clock)
+    try:
+        reports = {r.signal: r for r in io.check_ranges()}
+        assert reports["temp_ta"].status == "wrong"
+        assert "the module's channel is set to 0x0F (J), the config reads it as K" in (
+            reports["temp_ta"].detail)
+        r = io.read_all(force=True)["temp_ta"]
+        assert r.quality is Quality.out_of_range and r.value is None
+        assert "config reads it as K" in r.detail
+    finally:
+        io.close()
+
+
+def test_adam_6018_raw_0_and_ffff_are_under_and_over_range_not_0_c() -> None:
+    from guidelube.io.decoding import decode_reading
+    from guidelube.io.signals import resolve_signals
+
+    specs = resolve_signals(IoConfig.model_validate(io_dict()))
+    under = decode_reading(specs["temp_ta"], [0x0000], 0.0)
+    over = decode_reading(specs["temp_ta"], [0xFFFF], 0.0)
+    good = decode_reading(specs["temp_ta"], [1053], 0.0)
+    assert under.quality is Quality.out_of_range and under.value is None
+    assert under.detail == "under-range code 0"
+    assert over.quality is Quality.out_of_range and over.detail == "over-range code 65535"
+    assert good.ok and good.value == pytest.approx(1053 * 1370 / 65535)
+
+
+def test_a_4_20_ma_range_that_cannot_show_a_broken_loop_is_refused_unless_ne43_false() -> None:
+    cfg = io_dict()
+    cfg["signals"]["x_current"] = {"device": "adam", "group": "ai", "channel": 0,
+                                   "input_range": "4-20mA"}
+    with pytest.raises(ConfigError, match=(
+            r'signals.x_current.input_range = "4-20mA": on adam-6017 a broken 4-20 mA loop '
+            r"reads 4.0 mA .* or say ne43 = false to accept it")):
+        from guidelube.config import parse_config
+
+        parse_config({"io": cfg})
+    cfg["signals"]["x_current"]["ne43"] = False  # the user accepts it, knowingly
+    IoConfig.model_validate(cfg)
+    # the E1240's 4-20 mA has its burn-out status; the 750-455 its status bits: accepted
+    ok = io_dict()
+    assert IoConfig.model_validate(ok).signals["spindle_current"].input_range == "4-20mA"

@@ -62,7 +62,7 @@ def test_verify_passes_on_the_simulator_when_the_engineer_confirms_and_writes_bo
     r = verify(box(tmp_path, sim), "--with-pump", "--report", str(reports), stdin="y\n" * 8)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.splitlines()[-1] == (
-        "PASS: 19 passed, 0 unconfirmed, 0 failed, 0 declined, 0 not checked")
+        "PASS: 26 passed, 0 unconfirmed, 0 failed, 0 declined, 0 not checked")
     (md,) = reports.glob("io-verify-*.md")
     (js,) = reports.glob("io-verify-*.json")
     report = json.loads(js.read_text())
@@ -93,7 +93,7 @@ def test_yes_reports_switching_seen_addressing_not_confirmed_as_its_own_state_no
         assert steps[("output", out)]["status"] == "unconfirmed"
         assert "switching seen, addressing not confirmed" in steps[("output", out)]["detail"]
     text = verify(box(tmp_path, sim), "--yes").stdout
-    assert "UNCONFIRMED: 17 passed, 1 unconfirmed, 0 failed, 0 declined, 1 not checked" in text
+    assert "UNCONFIRMED: 24 passed, 1 unconfirmed, 0 failed, 0 declined, 1 not checked" in text
 
 
 def test_piped_answers_are_the_confirmations_and_a_no_is_not_a_pass(
@@ -105,7 +105,7 @@ def test_piped_answers_are_the_confirmations_and_a_no_is_not_a_pass(
     assert "Pulse alarm_output ON for 0.2 s? [y/N]" in r.stdout
     assert "Pulse pump_relay" not in r.stdout
     assert r.stdout.splitlines()[-2] == (
-        "FAIL: 17 passed, 0 unconfirmed, 1 failed, 0 declined, 1 not checked")
+        "FAIL: 24 passed, 0 unconfirmed, 1 failed, 0 declined, 1 not checked")
     assert ("failed block wago-750-352-lube group relay (alarm_output): the engineer did not "
             "see it switch (no)") in r.stdout
 
@@ -160,9 +160,9 @@ def test_a_block_one_address_off_fails_at_that_block(sim: int, tmp_path: Path) -
     line = site_profile(tmp_path, "adam-6018", tc_one_higher)
     r = verify(box(tmp_path, sim, line), "--yes")
     assert r.returncode == 1, r.stdout + r.stderr
-    # temp_td now reads channel 4, which has no thermocouple: full scale
-    assert re.search(r"failed block adam-6018 group tc \(temp_td\): out_of_range: above "
-                     r"valid_max 50", r.stdout), r.stdout
+    # temp_td now reads channel 4, which has no thermocouple: full scale, the over-range code
+    assert re.search(r"failed block adam-6018 group tc \(temp_td\): out_of_range: over-range "
+                     r"code 65535", r.stdout), r.stdout
 
 
 def test_sigterm_inside_a_modbus_call_lets_it_finish_then_stops_with_outputs_off(

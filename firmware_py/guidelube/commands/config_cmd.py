@@ -39,10 +39,16 @@ def run_check(args: argparse.Namespace) -> int:
     cfg = load_config(args.file)
     # what `run` would refuse, refused here (roles against [io], when the file has [io])
     check_controller(cfg, Path(args.file).name, wiring_only=True)
+    from guidelube.io.watchdog import watchdog_notes
+
+    notes = watchdog_notes(cfg.io)  # what the box cannot set itself: the user must
     if args.json:
-        print(json.dumps({"ok": True, "file": str(args.file), "config": cfg.model_dump(mode="json")}))
+        print(json.dumps({"ok": True, "file": str(args.file), "notes": notes,
+                          "config": cfg.model_dump(mode="json")}))
     else:
         print(f"{args.file}: ok")
+        for note in notes:
+            print(f"note: {note}")
     return 0
 
 

@@ -68,7 +68,7 @@ def register(isub: Any) -> None:
 
 @dataclass
 class Step:
-    kind: str  # "signal", "output", "watchdog"
+    kind: str  # "signal", "range", "output", "watchdog"
     name: str
     block: str  # the register block it checks, e.g. "wago-750-352-lube group relay"
     # "pass"; "fail"; "declined" (the engineer said no: not verified, the run fails);
@@ -200,6 +200,22 @@ def _check_signals(cfg: Any, io: Any, out: TextIO, quiet: bool) -> list[Step]:
             print(f"  {'ok  ' if ok else 'FAIL'} {name:<18} raw {raw['words']} "
                   f"-> {shown} {r.unit} {r.quality}{(' (' + r.detail + ')') if r.detail else ''}"
                   f"   [{block}, {where}]", file=out)
+    return steps
+
+
+def _check_ranges(cfg: Any, io: Any, out: TextIO) -> list[Step]:
+    """Each channel's range as its module reports it (ADAM type code, E1240 AI mode) against
+    the config's input_range: another range fails its block; a module that refuses the
+    register is listed, not passed."""
+    steps = []
+    for r in io.check_ranges():
+        block, source, _ch = _block_of(cfg, r.signal)
+        status = {"ok": "pass", "wrong": "fail"}.get(r.status, "not_checked")
+        detail = r.detail if r.status != "unreadable" else (
+            f"range not confirmed: the module did not give its range code ({r.detail})")
+        steps.append(Step("range", r.signal, f"{block} range", status, detail, {}, source))
+        mark = {"pass": "ok  ", "fail": "FAIL"}.get(status, "--  ")
+        print(f"  {mark} range of {r.signal}: {detail}", file=out)
     return steps
 
 
@@ -344,18 +360,6 @@ def _check_watchdogs(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out
     return steps
 
 
-def _vendor_setting(profile: Any) -> str:
-    """What the user sets on a module whose watchdog the vendor's tool sets."""
-    if profile.vendor == "Advantech":
-        return ("in ADAM.NET: enable the host idle (communication WDT) timeout with a time <= "
-                "[io.devices] watchdog_timeout_s, and set the channel's fail-safe value to OFF")
-    if profile.vendor == "Moxa":
-        return ("in the ioLogik web console: enable the host connection watchdog with a "
-                "timeout <= [io.devices] watchdog_timeout_s, and set the channel's safe mode "
-                "to OFF")
-    return "the module's communication watchdog, with its outputs' safe value OFF"
-
-
 def _silence_test(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out: TextIO,
                   pump_signal: str | None, rep: Any, block: str, source: str) -> Step:
     """A watchdog set with the vendor's tool, proven by silence: an output ON, no request to
@@ -363,7 +367,9 @@ def _silence_test(cfg: Any, io: Any, args: argparse.Namespace, ask: _Ask, out: T
     OFF. The box cannot read that setting; only this shows it is there."""
     dev_cfg = cfg.io.devices[rep.device]
     profile = cfg.io.profile(rep.profile)
-    setting = _vendor_setting(profile)
+    from guidelube.io.watchdog import vendor_setting
+
+    setting = vendor_setting(profile.vendor)
     timeout_s = dev_cfg.watchdog_timeout_s
     outs = [n for n in _outputs(cfg, io) if cfg.io.signals[n].device == rep.device]
     candidates = [n for n in outs if n != pump_signal] or (
@@ -451,8 +457,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         f"({_counts_text(report['counts'])})",
         "",
     ]
-    titles = {"signal": "Signals (raw and scaled)", "output": "Outputs (pulsed)",
-              "watchdog": "Module watchdogs"}
+    titles = {"signal": "Signals (raw and scaled)", "range": "Channel ranges on the modules",
+              "output": "Outputs (pulsed)", "watchdog": "Module watchdogs"}
     for kind, title in titles.items():
         rows = [s for s in report["steps"] if s["kind"] == kind]
         if not rows:
@@ -513,6 +519,7 @@ def run_verify(args: argparse.Namespace) -> int:
         io.open()
         print("1. signals", file=out)
         steps += _check_signals(cfg, io, out, quiet=False)
+        steps += _check_ranges(cfg, io, out)
         print("2. outputs", file=out)
         steps += _pulse_outputs(cfg, io, args, ask, out, pump_signal)
         print("3. module watchdogs", file=out)

@@ -153,6 +153,7 @@ def run_handler(args: argparse.Namespace) -> int:
         else:  # judged again at start: one from before a restart ends with its cause
             store.clear_alarm(STORAGE_ALARM, clock.time())
         arm_watchdogs(io, store, clock.time())
+        check_module_ranges(io)
         rollout = start_rollout(cfg, clock, config_dir, store)
         overrides = {}
         if rollout is not None:
@@ -210,6 +211,20 @@ def _clock_step(text: str) -> tuple[float, float]:
 
 WATCHDOG_ALARM = "io_watchdog_not_armed"
 STORAGE_ALARM = "storage_error"
+
+
+def check_module_ranges(io: Any) -> list[Any]:
+    """Each channel's range as its module reports it (ADAM type code, E1240 AI mode) against
+    the config: a channel set to another range reads out_of_range, not a value."""
+    log = logging.getLogger("guidelube.run")
+    reports = io.check_ranges()
+    for r in reports:
+        if r.status == "wrong":
+            log.error("I/O range of %s (device %s): %s", r.signal, r.device, r.detail)
+        elif r.status == "unreadable":
+            log.info("I/O range of %s (device %s) not confirmed: %s", r.signal, r.device,
+                     r.detail)
+    return list(reports)
 
 
 def arm_watchdogs(io: Any, store: Any, now: float) -> list[Any]:

@@ -407,6 +407,18 @@ class IoConfig(Section):
                     ch = profile.resolve(sig.group, sig.channel, sig.input_range)
                 except ProfileError as exc:
                     raise _ref_error(f"signals.{sig_name}", None, str(exc), None) from None
+                if ch.is_current_loop and sig.ne43 is not False and not ch.detects_broken_loop:
+                    # the module cannot tell a broken loop from 4.0 mA on this range: it
+                    # would be read as a good value
+                    raise _ref_error(
+                        f"signals.{sig_name}.input_range",
+                        ch.range_name,
+                        f"on {profile.id} a broken 4-20 mA loop reads 4.0 mA (the range "
+                        "starts at 4 mA and the module has no burn-out flag for it): wire it "
+                        "to a range that reaches 0 mA with ne43 = true, or say ne43 = false "
+                        "to accept it",
+                        None,
+                    )
                 if sig.ne43 and (ch.raw_range is None or ch.raw_range.unit != "mA"):
                     raise _ref_error(
                         f"signals.{sig_name}.ne43 = true",

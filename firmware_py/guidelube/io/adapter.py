@@ -38,7 +38,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("guidelube.io")
 
-__all__ = ["STALE_PERIODS", "ModbusIO", "WatchdogReport", "WatchdogStatus", "quiet_pymodbus"]
+__all__ = ["STALE_PERIODS", "ModbusIO", "RangeReport", "WatchdogReport", "WatchdogStatus",
+           "quiet_pymodbus"]
 
 # A signal is due when this fraction of its poll period has passed, so that a control loop
 # ticking at the poll period is not skipped for being a millisecond early.
@@ -46,6 +47,20 @@ _DUE_FRACTION = 0.95
 STALE_PERIODS = 3.0
 # qualities of a reply that came: a channel's own status (burn-out, over range) overrides them
 _VALUE_QUALITIES = (Quality.good, Quality.out_of_range, Quality.loop_fault, Quality.open_circuit)
+
+
+@dataclass(frozen=True)
+class RangeReport:
+    """One channel's range code checked against the config: ok, wrong or unreadable."""
+
+    signal: str
+    device: str
+    status: str
+    detail: str
+
+    def to_dict(self) -> dict[str, str]:
+        return {"signal": self.signal, "device": self.device, "status": self.status,
+                "detail": self.detail}
 
 
 @dataclass
@@ -88,6 +103,8 @@ class ModbusIO:
         self._status_read: dict[str, int | BusFailure] = {}
         self._raw: dict[str, list[int]] = {}  # the last words read, by signal (commissioning)
         self._last_attempt: dict[str, float] = {}
+        # signals whose module channel reads back another range than the config's
+        self._range_faults: dict[str, str] = {}
         self._opened = False
         # Requests sent, per device (for tests and `io read --json` diagnostics).
         self.requests_sent: dict[str, int] = {name: 0 for name in io_config.devices}
@@ -209,6 +226,11 @@ class ModbusIO:
         reading = self._last.get(name)
         if reading is None:
             return unknown(name, sig.unit)
+        wrong_range = self._range_faults.get(name)
+        if wrong_range is not None and reading.quality in _VALUE_QUALITIES:
+            # decoded with a range the module's channel is not set to: not a value
+            return Reading(name, None, sig.unit, Quality.out_of_range, reading.timestamp,
+                           wrong_range, mono=reading.mono)
         if reading.quality is Quality.good:
             # the age on the monotonic clock: a step of the wall clock changes no age
             mono = self.clock.monotonic() if at is None else at
@@ -394,6 +416,27 @@ class ModbusIO:
         self._keep(sig.name, reading)
         return reading
 
+    # ---------------------------------------------------------------- module ranges
+    def check_ranges(self) -> list[RangeReport]:
+        """Read each channel's range code (ADAM type code, E1240 AI mode) where the profile
+        says where it is, and compare it with the configured range. A channel set to
+        another range is not read as a value until the next check says it is right."""
+        if not self._opened:
+            self.open()
+        reports = []
+        for name, sig in self._signals.items():
+            if sig.range_check is not None:
+                dev = self._devices[sig.device]
+                report = _check_range(name, sig, dev)
+                if report.status == "wrong":
+                    self._range_faults[name] = report.detail
+                elif report.status == "ok":
+                    self._range_faults.pop(name, None)
+                self._log.report(f"range {name}", report.detail
+                                 if report.status == "wrong" else None)
+                reports.append(report)
+        return reports
+
     # ---------------------------------------------------------------- watchdogs
     def arm_watchdog(self, *, test_timeout_s: float | None = None) -> list[WatchdogReport]:
         """Set, start and confirm the communication watchdog of every module that drives an
@@ -465,3 +508,22 @@ class ModbusIO:
             "words": self._raw.get(name),
             "status": self._raw.get(f"{name}#status", [None])[0],
         }
+
+
+def _check_range(name: str, sig: SignalSpec, dev: _Device) -> RangeReport:
+    """One channel's range code read and judged."""
+    rc = sig.range_check
+    assert rc is not None
+    with dev.bus.lock:
+        if not dev.bus.connect(force=True):
+            return RangeReport(name, sig.device, "unreadable", f"bus {dev.bus.name} not connected")
+        try:
+            code = dev.bus.read(dev.target, rc.function, rc.address, 1, yield_first=False)[0]
+        except BusFailure as failure:
+            return RangeReport(name, sig.device, "unreadable",
+                               f"{rc.function} {rc.address}: {failure.detail}")
+    where = f"{rc.function} {rc.address} = 0x{code:02X}"
+    problem = rc.judge(code)
+    if problem:
+        return RangeReport(name, sig.device, "wrong", f"{problem} ({where})")
+    return RangeReport(name, sig.device, "ok", f"{rc.range_name} ({where})")

@@ -49,6 +49,12 @@ def decode_reading(sig: SignalSpec, raw_words: list[int], ts: float) -> Reading:
             sig.name, None, sig.unit, Quality.out_of_range, ts,
             f"over-range code {int(raw)}", raw,
         )
+    if raw.is_integer() and int(raw) in sig.under_range_raw:
+        # below the module's range (ADAM-6018: 0x0000): not the range's bottom value
+        quality = Quality.loop_fault if sig.ne43 is not None else Quality.out_of_range
+        return Reading(sig.name, None, sig.unit, quality, ts,
+                       f"under-range code {int(raw)}", raw if quality is Quality.out_of_range
+                       else None)
     if sig.fault_bits is not None and int(raw) & sig.fault_bits:
         return _flagged(sig, int(raw), ts)
     if sig.value_mask is not None:

@@ -12,9 +12,11 @@ from guidelube.profiles import (
     Function,
     Kind,
     ProfileError,
+    RangeRegister,
     RawRange,
     RegisterWrite,
     ResolvedChannel,
+    ResolvedRangeCheck,
     ResolvedStatus,
     StatusCode,
     WatchdogSpec,
@@ -30,8 +32,8 @@ from guidelube.profiles import (
 
 __all__ = [
     "MAX_PROFILE_BYTES", "PROFILE_FORMAT", "PROFILE_VERSIONS", "ChannelGroup", "ChannelStatus",
-    "DataType", "DeviceProfile", "Function", "Kind", "ProfileError", "RawRange",
-    "RegisterWrite", "ResolvedChannel", "ResolvedStatus", "StatusCode", "WatchdogSpec",
+    "DataType", "DeviceProfile", "Function", "Kind", "ProfileError", "RangeRegister",
+    "RawRange", "RegisterWrite", "ResolvedChannel", "ResolvedRangeCheck", "ResolvedStatus", "StatusCode", "WatchdogSpec",
     "WordOrder", "available_profiles", "check_site_dir", "load_profile", "parse_profile",
     "parse_profile_file", "profile_dir", "site_profile_ids",
 ]

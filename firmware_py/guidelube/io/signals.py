@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 from guidelube.io.bus import BIT_FUNCTIONS
 from guidelube.io.codec import register_count
-from guidelube.profiles import RawRange, ResolvedStatus
+from guidelube.profiles import RawRange, ResolvedRangeCheck, ResolvedStatus
 
 if TYPE_CHECKING:
     from guidelube.config.io import DeviceConfig, IoConfig, SignalConfig
@@ -48,6 +48,10 @@ class SignalSpec:
     ne43: tuple[float, float] | None = None
     # set on the internal probe that reads another signal's status
     status_of: str | None = None
+    # raw codes meaning below the module's range (ADAM-6018: 0x0000)
+    under_range_raw: tuple[int, ...] = ()
+    # where the module says which range the channel is set to (checked at start)
+    range_check: ResolvedRangeCheck | None = None
 
     @property
     def width(self) -> int:
@@ -125,6 +129,8 @@ def resolve_signal(name: str, sig: SignalConfig, dev: DeviceConfig, io: IoConfig
             fault_bits=ch.fault_bits,
             status=ch.status,
             ne43=(sig.ne43_low_ma, sig.ne43_high_ma) if ne43_on else None,
+            under_range_raw=ch.under_range_raw,
+            range_check=ch.range_check,
         )
     assert sig.function is not None and sig.address is not None
     return SignalSpec(

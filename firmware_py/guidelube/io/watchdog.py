@@ -25,10 +25,13 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from guidelube.io.bus import BusFailure, ModbusBus, OnceLog, Target
 from guidelube.profiles import WatchdogSpec
+
+if TYPE_CHECKING:
+    from guidelube.config.io import IoConfig
 
 log = logging.getLogger("guidelube.io")
 
@@ -346,6 +349,54 @@ class ModuleWatchdog:
         if got != value:
             return f"register {address} reads {got} after writing {value}"
         return ""
+
+
+def vendor_setting(vendor: str) -> str:
+    """What the user sets on a module whose watchdog only the vendor's tool sets."""
+    if vendor == "Advantech":
+        return ("in ADAM.NET: enable the host idle (communication WDT) timeout with a time <= "
+                "[io.devices] watchdog_timeout_s, and set the channel's fail-safe value to OFF")
+    if vendor == "Moxa":
+        return ("in the ioLogik web console: enable the host connection watchdog with a "
+                "timeout <= [io.devices] watchdog_timeout_s, and set the channel's safe mode "
+                "to OFF")
+    return "the module's communication watchdog, with its outputs' safe value OFF"
+
+
+def watchdog_notes(io_config: IoConfig) -> list[str]:
+    """For `config check`: each module that drives an output and whose watchdog the box
+    cannot set, with what to set on it, and the rule about other masters."""
+    notes = []
+    for name, dev in io_config.devices.items():
+        if dev.profile is None:
+            continue
+        outputs = [s for s, sig in io_config.signals.items()
+                   if sig.device == name and _drives(io_config, sig)]
+        if not outputs:
+            continue
+        profile = io_config.profile(dev.profile)
+        wd = profile.watchdog
+        if wd is not None and wd.settable:
+            continue
+        notes.append(
+            f"[io.devices.{name}] ({profile.id}) drives {', '.join(outputs)}: its "
+            f"communication watchdog is set with the vendor's tool, not over Modbus: set it "
+            f"{vendor_setting(profile.vendor)} (watchdog_timeout_s = "
+            f"{dev.watchdog_timeout_s:g}); `guidelube io verify` proves it by silence; no "
+            "other Modbus master may poll this module (its traffic would keep the watchdog "
+            "alive)"
+        )
+    return notes
+
+
+def _drives(io_config: IoConfig, sig: object) -> bool:
+    channel = getattr(sig, "channel", None)
+    if channel is None:
+        return getattr(sig, "function", None) == "coil"
+    dev = io_config.devices[sig.device]  # type: ignore[attr-defined]
+    assert dev.profile is not None
+    group = sig.group  # type: ignore[attr-defined]
+    return io_config.profile(dev.profile).resolve(group, channel, None).writable
 
 
 def _next_trigger(value: int) -> int:

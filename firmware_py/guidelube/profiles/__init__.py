@@ -112,6 +112,19 @@ class ChannelStatus(_Model):
         return self
 
 
+class RangeRegister(_Model):
+    """A channel's input range as the module reports it (ADAM type code, E1240 AI mode)."""
+
+    function: Function
+    address: int = Field(ge=0, le=65_535, description="address of channel 0's code")
+    stride: int = Field(1, ge=1, le=16)
+    # range name -> the codes that mean it (a range the box may read: E1240 4-20 mA only
+    # in the burn-out mode, whose status the profile relies on)
+    codes: dict[str, list[int]]
+    note: str = ""
+    source: str = ""
+
+
 class ChannelGroup(_Model):
     kind: Kind
     function: Function
@@ -125,6 +138,10 @@ class ChannelGroup(_Model):
     # Raw codes the module reports instead of a measurement.
     open_circuit_raw: list[int] = Field(default_factory=list)
     over_range_raw: list[int] = Field(default_factory=list)
+    under_range_raw: list[int] = Field(default_factory=list)
+    # Where the module says which range (type code, AI mode) each channel is set to, and
+    # the codes of the profile's ranges: read at start and by `io verify`.
+    range_register: RangeRegister | None = None
     # Bits of the raw word that carry the value (the rest is status): WAGO 750-455 0x7FF8.
     value_mask: int | None = Field(None, ge=1, le=65_535)
     # Status bits of the raw word: any set means the module flags the reading, at the
@@ -159,6 +176,10 @@ class ChannelGroup(_Model):
             for name in self.status.ranges:
                 if name not in self.ranges:
                     raise ValueError(f"status.ranges: {name!r} is not one of ranges")
+        if self.range_register is not None:
+            for name in self.range_register.codes:
+                if name not in self.ranges:
+                    raise ValueError(f"range_register.codes: {name!r} is not one of ranges")
         return self
 
     @property
@@ -298,6 +319,7 @@ class DeviceProfile(_Model):
             raw_range=rng,
             open_circuit_raw=tuple(g.open_circuit_raw),
             over_range_raw=tuple(g.over_range_raw),
+            under_range_raw=tuple(g.under_range_raw),
             writable=g.writable,
             readback_function=g.readback_function,
             readback_address=readback_address,
@@ -305,7 +327,41 @@ class DeviceProfile(_Model):
             value_mask=g.value_mask,
             fault_bits=g.fault_bits,
             status=status,
+            range_check=_range_check(g.range_register, channel, range_name),
         )
+
+
+def _range_check(reg: RangeRegister | None, channel: int,
+                 range_name: str | None) -> ResolvedRangeCheck | None:
+    if reg is None or range_name is None:
+        return None
+    return ResolvedRangeCheck(
+        function=reg.function, address=reg.address + channel * reg.stride,
+        range_name=range_name, codes=tuple(reg.codes.get(range_name, ())),
+        known={c: n for n, cs in reg.codes.items() for c in cs},
+    )
+
+
+@dataclass(frozen=True)
+class ResolvedRangeCheck:
+    """Where one channel's range code is, and the codes that mean the configured range."""
+
+    function: Function
+    address: int
+    range_name: str
+    codes: tuple[int, ...]  # empty: the profile knows no code for this range
+    known: dict[int, str]  # every code the profile names -> its range
+
+    def judge(self, code: int) -> str:
+        """'' when `code` is the configured range, else what is wrong."""
+        if code in self.codes:
+            return ""
+        what = self.known.get(code)
+        shown = f"0x{code:02X}" + (f" ({what})" if what else " (a range this profile has no "
+                                   "name for)")
+        want = ", ".join(f"0x{c:02X}" for c in self.codes) or "unknown"
+        return (f"the module's channel is set to {shown}, the config reads it as "
+                f"{self.range_name} (code {want})")
 
 
 @dataclass(frozen=True)
@@ -339,6 +395,18 @@ class ResolvedChannel:
     value_mask: int | None = None
     fault_bits: int | None = None
     status: ResolvedStatus | None = None
+    under_range_raw: tuple[int, ...] = ()
+    range_check: ResolvedRangeCheck | None = None
+
+    @property
+    def detects_broken_loop(self) -> bool:
+        """A 4-20 mA input that can tell a broken loop from 4 mA: the module flags it (status
+        bits, a status register for this range) or its range reaches below 4 mA, where NE 43
+        sees it."""
+        rng = self.raw_range
+        return (self.fault_bits is not None or self.status is not None
+                or bool(self.under_range_raw)
+                or (rng is not None and min(rng.eng) < 4.0))
 
     @property
     def is_current_loop(self) -> bool:

@@ -19,6 +19,7 @@ convention, and `io verify` is where a module settles it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,10 @@ class Printed:
     channels: int = 1  # consecutive channels the row covers
     words_per_channel: int = 1  # registers each channel takes (2 for a float)
     note: str = ""
+    # the word order the manual states for a multi-word value ("Hi word first": ABCD)
+    word_order: str | None = None
+    # for a hex (WAGO) address: the table it is in, when not the holding registers
+    function: str | None = None
 
 
 @dataclass(frozen=True)
@@ -89,9 +94,10 @@ WAGO_750_352 = Manual(
         "WD_AC_STOP_SIMPLE": Printed("0x1008", "Simply stop watchdog, WD_AC_STOP_SIMPLE",
                                      note="0xAA55 or 0x55AA stops it; an existing watchdog "
                                      "fault is reset"),
-        "output image": Printed("0x0000", "process image of the outputs, written from 0x0000"),
-        "output read-back": Printed("0x0200", "process image of the outputs, read back from "
-                                    "0x0200"),
+        "output image": Printed("0x0000", "process image of the output bits, written from "
+                                "0x0000", function="coil"),
+        "output read-back": Printed("0x0200", "process image of the output bits, read back "
+                                    "from 0x0200", function="coil"),
     },
     notes=[
         "To activate it: set the time (0x1000), then the function code mask (0x1001), "
@@ -161,7 +167,8 @@ MOXA_E1240 = Manual(
     rows={
         "AI value": Printed(30001, "Read AI Value", channels=8, note="0x0000-0x0007"),
         "AI scaling value": Printed(30009, "Read AI Scaling Value Hi/Low (float)", channels=8,
-                                    words_per_channel=2, note="0x0008-0x0017, Hi word first"),
+                                    words_per_channel=2, note="0x0008-0x0017, Hi word first",
+                                    word_order="ABCD"),
         "AI mode": Printed(40025, "AI Mode", channels=8, note="0x0018-0x001F"),
         "AI status": Printed(30061, "Read AI Current Mode Status", channels=8,
                              note="0x003C-0x0043: 0 normal, 1 burn-out, 2 over range, "
@@ -194,3 +201,75 @@ def manual_for(vendor: str, model: str) -> Manual | None:
 def wago_register(name: str) -> int:
     """A WAGO watchdog register's PDU address, from the manual's table."""
     return pdu_address(WAGO_750_352.rows[name].reference)[1]
+
+
+# where each profile's blocks sit in their manual's table: (group or block, row name)
+PROFILE_ROWS: dict[str, dict[str, str]] = {
+    "adam-6017": {"ai": "AI value", "do": "DO value"},
+    "adam-6018": {"tc": "AI value", "do": "DO value", "tc.status": "Burn out"},
+    "adam-6060": {"di": "DI value", "relay": "Relay value"},
+    "moxa-e1214": {"relay": "DO value", "di": "DI value"},
+    "moxa-e1240": {"ai": "AI scaling value", "ai_raw": "AI value", "ai.status": "AI status"},
+    "wago-750-352-lube": {
+        "relay": "output image", "relay.readback": "output read-back",
+        "watchdog.timeout": "WD_TIME", "watchdog.mask": "WD_FCM_1_16",
+        "watchdog.trigger": "WD_TRIGGER", "watchdog.status": "WD_RUNNING",
+        "watchdog.restart": "WD_RESTART", "watchdog.clear": "WD_AC_STOP_SIMPLE",
+    },
+}
+
+
+def disagreements(profile: Any, manual: Manual, rows: dict[str, str]) -> list[str]:
+    """Where a profile's blocks differ from its manual's table (empty: they agree)."""
+    out: list[str] = []
+
+    def at(what: str, function: str, address: int, row_name: str, count: int | None = None,
+           stride: int | None = None, word_order: str | None = None) -> None:
+        row = manual.rows[row_name]
+        fn, addr = pdu_address(row.reference)
+        fn = row.function or fn
+        if (function, address) != (fn, addr):
+            out.append(f"{profile.id} {what}: {function} {address}, but the manual's "
+                       f"{row.reference} ({row.name}) is {fn} {addr}")
+        if count is not None and row.channels > 1 and count != row.channels:
+            out.append(f"{profile.id} {what}: {count} channels, the manual has {row.channels}")
+        if stride is not None and stride != row.words_per_channel:
+            out.append(f"{profile.id} {what}: stride {stride}, the manual's {row.name} takes "
+                       f"{row.words_per_channel} word(s) per channel")
+        if row.word_order is not None and word_order is not None and word_order != row.word_order:
+            out.append(f"{profile.id} {what}: word order {word_order}, the manual says "
+                       f"{row.word_order} ({row.note})")
+
+    for key, row_name in rows.items():
+        group_name, _, part = key.partition(".")
+        if group_name == "watchdog":
+            wd = profile.watchdog
+            if wd is None:
+                out.append(f"{profile.id}: no watchdog, the manual has {row_name}")
+                continue
+            address = {
+                "timeout": wd.timeout_address, "trigger": wd.trigger_address,
+                "status": wd.status_address,
+                "restart": wd.restart.address if wd.restart else None,
+                "clear": wd.clear.address if wd.clear else None,
+                "mask": next((w.address for w in (*wd.before, *wd.after)
+                              if w.address not in (wd.timeout_address, wd.trigger_address)),
+                             None),
+            }[part]
+            if address is None:
+                out.append(f"{profile.id} watchdog {part}: missing (manual: {row_name})")
+                continue
+            at(f"watchdog {part}", "holding_register", address, row_name)
+            continue
+        g = profile.groups[group_name]
+        if part == "status":
+            assert g.status is not None
+            at(f"group {group_name} status", g.status.function, g.status.address, row_name,
+               stride=None)
+        elif part == "readback":
+            at(f"group {group_name} read-back", g.readback_function, g.readback_address,
+               row_name)
+        else:
+            at(f"group {group_name}", g.function, g.address, row_name, g.count, g.stride,
+               g.word_order)
+    return out

@@ -44,7 +44,16 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from guidelube_tools.sim.faults import Fault, FaultSet, parse_fault
 from guidelube_tools.sim.lathe import LatheParams
 from guidelube_tools.sim.machine import Machine
-from guidelube_tools.sim.manuals import WAGO_750_352, manual_for
+from guidelube_tools.sim.manuals import (
+    ADAM_6017,
+    ADAM_6018,
+    ADAM_RANGE_CODES,
+    MOXA_E1240,
+    MOXA_E1240_AI_MODES,
+    WAGO_750_352,
+    manual_for,
+    pdu_address,
+)
 from guidelube_tools.sim.pump import PumpParams
 from guidelube_tools.sim.register_map import (
     TABLE_OF_CODE,
@@ -70,6 +79,37 @@ E1240_BURN_OUT_MA = 2.0
 
 class SimError(GuidelubeError):
     """The simulator cannot start as asked (port taken, bad wiring, bad fault)."""
+
+
+def _range_codes(io: IoConfig, dm: DeviceMap) -> dict[int, int]:
+    """The range codes a module shows for its wired channels (ADAM type codes at 40201.., the
+    E1240's AI mode at 40025..), numbers from the module's manual (sim/manuals.py) for the
+    range each signal says its channel is set to: what the site set on the module."""
+    if dm.profile is None:
+        return {}
+    manual = manual_for(dm.profile.vendor, dm.profile.model)
+    if manual in (ADAM_6017, ADAM_6018):
+        row, table = manual.rows["AI type code"], ADAM_RANGE_CODES
+    elif manual is MOXA_E1240:
+        # the simulated E1240 reports burn-out (its AI status): 4-20 mA is mode 4
+        row = manual.rows["AI mode"]
+        table = {**MOXA_E1240_AI_MODES, "4-20mA": MOXA_E1240_AI_MODES["4-20mA burn-out"]}
+    else:
+        return {}
+    base = pdu_address(row.reference)[1]
+    codes: dict[int, int] = {}
+    for sig in io.signals.values():
+        if sig.device != dm.name or sig.channel is None or not 0 <= sig.channel < row.channels:
+            continue
+        group = dm.profile.groups.get(sig.group or next(iter(dm.profile.groups)))
+        name = sig.input_range or (group.default_range if group is not None else None)
+        if group is None or group.kind not in ("analog_input", "thermocouple_input"):
+            continue
+        if name in table:
+            codes[base + sig.channel] = table[name]
+    for address in range(base, base + row.channels):
+        dm.add_address("h", address)
+    return codes
 
 
 def _watchdog_of(dm: DeviceMap) -> WagoWatchdog | None:
@@ -128,6 +168,7 @@ class SimServer:
         self._rng = random.Random(seed)
         self._coils: dict[str, dict[int, bool]] = {dm.name: {} for dm in self.maps}
         self._watchdogs = {dm.name: _watchdog_of(dm) for dm in self.maps}
+        self._range_codes = {dm.name: _range_codes(io, dm) for dm in self.maps}
         self._relay_device = next((dm.name for dm in self.maps if dm.points_of("pump_relay")), None)
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -575,6 +616,9 @@ class SimServer:
         if table == "h" and wd is not None:
             for addr, word in wd.registers().items():
                 _put(registers, addr - start, word)
+        if table == "h":
+            for addr, code in self._range_codes[dm.name].items():
+                _put(registers, addr - start, code)
 
     def _status_code(self, dm: DeviceMap, sp: StatusPoint, values: dict[str, Any]) -> int:
         """A channel's status as the module reports it: a burn-out flag (1: no thermocouple
