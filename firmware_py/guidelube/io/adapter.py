@@ -394,9 +394,11 @@ class ModbusIO:
         wd = self._watchdogs.get(dev.name)
         refused = (failure is not None and failure.code == DEVICE_FAILURE) or (
             failure is None and state != on and on)
-        if refused and on and not _after_restart and wd is not None and not wd.recover():
-            # The module's watchdog had run out (the master was silent past its time): it
-            # answers exception 4 / drops output writes until restarted. Restarted: again.
+        if refused and not _after_restart and wd is not None and not wd.recover():
+            # The module's watchdog had run out (the master was silent past its time: a
+            # stall, or the previous run's stop): it answers exception 4 / drops output
+            # writes until restarted. Restarted: write again, OFF too (an OFF that cannot be
+            # read back is not confirmed, even though the time-out set the outputs to 0).
             return self.write_coil(name, on, _after_restart=True)
         if failure is not None:
             return self._fail_write(sig, failure.quality, failure.detail)

@@ -272,6 +272,19 @@ class ModuleWatchdog:
                 return got
             if got != spec.status_expired_value:
                 return "" if got == spec.status_active_value else f"status reads {got}"
+            if not self.was_armed and spec.clear is not None:
+                # run out before this process armed it: the previous run's stop left it so
+                # (expected). Stopped and cleared, so that the start's OFF goes through;
+                # arm() then sets it afresh and says what it found.
+                c = spec.clear
+                problem = self._write(c.address, c.value, verify=False)
+                after = self._read(spec.status_address)
+                if problem or after not in (0, None):
+                    return problem or f"status register {spec.status_address} reads {after}"
+                self.found_expired = True
+                log.debug("device %s: its watchdog had run out before this start; cleared",
+                          self.device)
+                return ""
             if spec.restart is not None:
                 r = spec.restart
                 self._write(r.address, r.value, verify=False)
