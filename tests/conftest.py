@@ -59,10 +59,11 @@ sys.addaudithook(_count_spawns)
 _children_seen: dict[str, object] = {"spawns": -1, "children": {}}
 
 
-def _children_now() -> dict[int, str]:
+def _children_now(fresh: bool = False) -> dict[int, str]:
     """_children(), from the last scan when no process was started since (a child that
-    exited meanwhile may still be listed: it is then only in a before-set, never reported)."""
-    if _children_seen["spawns"] != _spawns[0]:
+    exited meanwhile may still be listed: it is then only in a before-set, never reported);
+    `fresh` scans anyway (waiting for a child listed to go)."""
+    if fresh or _children_seen["spawns"] != _spawns[0]:
         spawns = _spawns[0]
         _children_seen["children"] = _children()
         _children_seen["spawns"] = spawns
@@ -155,7 +156,8 @@ def no_leaks(request: pytest.FixtureRequest):
         threads = [t for t in threading.enumerate()
                    if t not in threads_before and t.is_alive()]
         fds = _leaked_fds(fds_before)
-        children = {p: c for p, c in _children_now().items() if p not in children_before}
+        children = {p: c for p, c in _children_now(fresh=not first).items()
+                    if p not in children_before}
         if not (threads or fds or children) or time.monotonic() > end:
             break
         if not first:

@@ -60,3 +60,20 @@ def test_leak_check_fails_tests_that_leave_a_child_a_thread_or_a_file(
     assert "E       AssertionError: test leaked child processes" in out
     assert "E       AssertionError: test leaked threads ['left-behind (daemon)']" in out
     assert "E       AssertionError: test leaked open files" in out
+
+
+CHILD_EXITING = '''
+import subprocess, sys, threading
+
+def test_a_child_that_exits_within_the_grace_is_not_a_leak():
+    # still running when the test returns; gone a moment later (reaped by its own thread)
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.5)"])
+    threading.Thread(target=p.wait, daemon=True).start()
+'''
+
+
+def test_leak_check_waits_for_a_child_that_is_exiting(pytester: pytest.Pytester) -> None:
+    pytester.makeconftest(CONFTEST.read_text())
+    pytester.makepyfile(test_exiting=CHILD_EXITING)
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "-p", "no:xdist")
+    result.assert_outcomes(passed=1)

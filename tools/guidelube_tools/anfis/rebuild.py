@@ -150,7 +150,7 @@ def keep_or_write(kind: str, rebuilt: Path, target: Path) -> str:
                 problems, worst = model_differences(json.loads(rebuilt.read_text("utf-8")), old)
             if not problems:
                 how = (f"largest relative difference {worst:.2g}, tolerance {PARAM_REL_TOL:g}"
-                       if worst else "identical")
+                       if worst else "every number identical")
                 return f"kept {target} (the rebuild is the same model: {how})"
         else:
             problems = summary_differences(rebuilt.read_text("utf-8"), target.read_text("utf-8"))
