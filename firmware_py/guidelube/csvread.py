@@ -4,7 +4,11 @@ bounds: the one reader of such files, for the box's commands and the trainer ali
 What it owns:
 - Memory bounded before a line is read: lines come from `readline(limit)`, so a file of
   one 2 GB line costs one limit's worth of memory and is refused at that line, instead of
-  being read whole before the csv module's field limit applies.
+  being read whole before the csv module's field limit applies. The same limit holds for
+  a record: a quoted newline continues a record on the next line, and a record of many
+  such lines (each with its fields) is refused once it is longer than one line may be,
+  not gathered whole (a 48 MB file was one record of 24 million fields).
+- A file whose lines end in CR alone is named so, not with the csv module's advice.
 - Line numbers that are the file's: counted here as physical lines (the header is line
   1), a row's number is the line it starts on, whatever the csv module counted.
 - The header: names stripped of blanks; a name given twice is refused (which of the two
@@ -47,6 +51,8 @@ class _BoundedLines:
         self._path = path
         self._max = max_bytes
         self.count = 0  # lines handed out so far
+        self.record_start = 1  # the line the record being read starts on
+        self.record_chars = 0  # of the record being read (the caller resets it)
 
     def __iter__(self) -> _BoundedLines:
         return self
@@ -59,6 +65,13 @@ class _BoundedLines:
         if len(raw) > self._max:
             raise DataFileError(
                 f"{self._path}: line {self.count}: longer than {self._max:,} characters "
+                "(not a table of numbers)"
+            )
+        self.record_chars += len(raw)
+        if self.record_chars > self._max:
+            raise DataFileError(
+                f"{self._path}: line {self.record_start}: a record (quoted across lines "
+                f"{self.record_start}-{self.count}) longer than {self._max:,} characters "
                 "(not a table of numbers)"
             )
         try:
@@ -114,12 +127,17 @@ class NumericTable:
         self._fh.close()
 
     def _next(self) -> list[str] | None:
+        self._lines.record_start = self._lines.count + 1
+        self._lines.record_chars = 0
         try:
             return next(self._reader)
         except StopIteration:
             return None
         except csv.Error as exc:
-            raise DataFileError(f"{self.path}: line {self._lines.count}: {exc}") from None
+            why = str(exc)
+            if why.startswith("new-line character seen in unquoted field"):
+                why = "a line that ends in CR alone (lines must end in LF or CR LF)"
+            raise DataFileError(f"{self.path}: line {self._lines.count}: {why}") from None
 
     def _read_header(self) -> list[str]:
         path = self.path

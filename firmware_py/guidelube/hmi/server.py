@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import SplitResult, parse_qs
 
 from guidelube.hmi import pages
 from guidelube.hmi.assets import CSS, JS
@@ -297,10 +297,7 @@ class _Exchange:
         self.do_GET()
 
     def do_GET(self) -> None:
-        if self.path == "/api/state":  # the common case, without urlsplit
-            url = _STATE_URL
-        else:
-            url = urlsplit(self.path)
+        url = _STATE_URL if self.path == "/api/state" else _split_target(self.path)
         path = url.path
         ctx = self.ctx
         snap = ctx.box.latest()
@@ -368,7 +365,7 @@ class _Exchange:
 
     # -- POST ---------------------------------------------------------------------------
     def do_POST(self) -> None:
-        path = urlsplit(self.path).path
+        path = _split_target(self.path).path
         if not self._same_origin():
             self._json(403, {"ok": False, "error": "cross-site request refused"})
             return
@@ -468,7 +465,6 @@ def _local_path(p: str) -> str:
 MAX_HEAD_BYTES = 16 * 1024
 SWITCH_INTERVAL_S = 0.0005
 _REASONS = {s.value: s.phrase for s in HTTPStatus}
-_STATE_URL = urlsplit("/api/state")
 _SECURITY = "".join(f"{k}: {v}\r\n" for k, v in SECURITY_HEADERS).encode("latin-1")
 # served by the connection thread itself: no database, no waiting (see _Reactor)
 _INLINE_PATHS = frozenset({"/api/state", "/static/app.css", "/static/app.js"})
@@ -504,11 +500,30 @@ class _BadRequest(Exception):
         self.status = status
 
 
+def _split_target(target: str) -> SplitResult:
+    """An origin-form request target (the parser refused every other form) as its path and
+    query. Not urlsplit: that reads `//name/...` as a host and raises on `//[x`, and the
+    path a client asked for is the path, whatever it looks like."""
+    rest, _, _fragment = target.partition("#")
+    path, _, query = rest.partition("?")
+    return SplitResult("", "", path, query, "")
+
+
+_STATE_URL = _split_target("/api/state")
+
+
 def _host_name(host: str) -> str:
-    """The name or address of a Host header, without its port and brackets."""
+    """The name or address of a Host header, without its port and brackets; a Host that is
+    not `name`, `name:port`, `[v6]` or `[v6]:port` comes back whole (and matches none)."""
     if host.startswith("["):
-        return host[1:].partition("]")[0]
-    return host.rpartition(":")[0] if host.count(":") == 1 else host
+        inside, sep, after = host[1:].partition("]")
+        if sep and (not after or (after[0] == ":" and after[1:].isdigit())):
+            return inside
+        return host
+    if host.count(":") == 1:
+        name, _, port = host.partition(":")
+        return name if port.isdigit() else host
+    return host
 
 
 class _Conn:
@@ -573,6 +588,11 @@ class _Reactor:
         self._wake_r.setblocking(False)
         self._wake_w.setblocking(False)
         self._done: deque[tuple[_Conn, Response]] = deque()
+        # connections whose next (pipelined) request is already in the buffer, taken one
+        # request each per pass of the loop: not by recursion from the answer before (a
+        # thousand pipelined requests were a RecursionError), and not all of one client's
+        # before anyone else's
+        self._ready: deque[_Conn] = deque()
         self._jobs: queue.SimpleQueue[tuple[_Conn, Request] | None] = queue.SimpleQueue()
         self._stop = threading.Event()
         self.refused = 0
@@ -591,7 +611,7 @@ class _Reactor:
     def run(self) -> None:
         next_sweep = 0.0
         while not self._stop.is_set():
-            events = self.sel.select(0.1)
+            events = self.sel.select(0 if self._ready else 0.1)
             for key, mask in events:
                 if key.fileobj is self.listener:
                     self._accept()
@@ -599,6 +619,10 @@ class _Reactor:
                     self._drain_wake()
                 else:
                     self._on_event(key.data, mask)
+            for _ in range(len(self._ready)):
+                conn = self._ready.popleft()
+                if not conn.closed and not conn.busy and conn.inbuf:
+                    self._on_event(conn, 0)  # 0: neither read nor write, the next request
             now = time.monotonic()
             if now >= next_sweep:
                 next_sweep = now + 0.1
@@ -619,6 +643,8 @@ class _Reactor:
                     self._write(conn)
                 if mask & selectors.EVENT_READ and not conn.closed:
                     self._read(conn)
+                if not mask:
+                    self._next_request(conn)
         except (OSError, ssl.SSLError) as exc:
             log.debug("web page connection from %s: %s", conn.addr[0], exc)
             self._close(conn)
@@ -829,6 +855,10 @@ class _Reactor:
         if len(parts) != 3 or parts[2] not in ("HTTP/1.1", "HTTP/1.0") or not parts[1]:
             raise _BadRequest(400, "bad request line")
         method, target, version = parts
+        if not target.startswith("/"):
+            # origin-form only: an absolute-form target names a host of its own (which the
+            # Host check would not see), `*` and authority-form are for proxies
+            raise _BadRequest(400, "bad request target (a path is expected)")
         headers = _Headers()
         for line in lines[1:]:
             name, sep, value = line.partition(":")
@@ -847,11 +877,15 @@ class _Reactor:
                 raise _BadRequest(411, "Content-Length needed")
             length = 0
         else:
-            if not length_text.isdigit():
+            # ASCII digits only: str.isdigit() also accepts "\xb2" (superscript two), which
+            # int() refuses; and a number of thousands of digits is over any limit before
+            # int() is asked (it refuses those beyond 4300 digits)
+            if not (length_text.isascii() and length_text.isdigit()):
                 raise _BadRequest(400, "bad Content-Length")
-            length = int(length_text)
             limit = (self.ctx.gateway.max_bytes if target.startswith("/api/cmd/")
                      else MAX_FORM_BYTES)
+            digits = length_text.lstrip("0") or "0"
+            length = int(digits) if len(digits) <= 18 else limit + 1
             if length > limit:
                 raise _BadRequest(413, f"body larger than {limit} bytes")
         start = end + 4
@@ -860,7 +894,9 @@ class _Reactor:
         body = bytes(buf[start:start + length])
         del buf[:start + length]
         host = dict.get(headers, "host")
-        if host is None and version == "HTTP/1.1":
+        if not host and version == "HTTP/1.1":
+            # an empty Host is no Host: it would skip the Host check (an HTTP/1.0 request
+            # without one is served under the listen address's names)
             raise _BadRequest(400, "Host header needed")
         connection = dict.get(headers, "connection", "").lower()
         conn.keep = not conn.half_closed and (
@@ -929,9 +965,9 @@ class _Reactor:
         conn.busy = False
         conn.deadline = time.monotonic() + self.keep_alive_s
         self._watch(conn, selectors.EVENT_READ)
-        if conn.inbuf:  # a pipelined request is already here
+        if conn.inbuf:  # a pipelined request is already here: the loop's next pass
             conn.deadline = time.monotonic() + self.ctx.request_timeout_s
-            self._next_request(conn)
+            self._ready.append(conn)
 
 
 class HmiServer:
