@@ -191,3 +191,35 @@ def test_every_telemetry_and_state_field_is_declared_and_numbers_are_rounded(rig
     lube = [m.json() for m in sub.on("event/lube")]
     assert lube and set(lube[-1]) <= _declared("event-lube")
     assert lube[-1]["run_s"] > 0 and lube[-1]["baseline_ml"] > 0
+
+
+def test_shadow_mode_state_carries_the_ledger_and_lube_events_the_would_be_decision(rig):
+    """Through the real broker: in shadow mode each lube event carries smart's would-be
+    decision (valid against schemas/mqtt), and the retained state the shadow summary, equal
+    to the ledger read from the cycle records."""
+    from pathlib import Path
+
+    import jsonschema
+    from guidelube.mqtt.payloads import LubeEvent, StatePayload
+
+    ctl, _, sub, _ = rig
+    assert ctl.handle_command("mode", {"mode": "shadow"})["ok"]
+    _run(ctl, 1000)
+    _run_until(ctl, sub, lambda ms: sum(
+        m.topic.endswith("event/lube") and m.json().get("shadow") is not None
+        for m in ms) >= 2)
+    schemas = Path(__file__).resolve().parents[1] / "schemas" / "mqtt"
+    lube_schema = json.loads((schemas / "event-lube.schema.json").read_text())
+    shadow_events = [m.json() for m in sub.on("event/lube") if m.json().get("shadow")]
+    for e in shadow_events:
+        LubeEvent.model_validate(e)
+        jsonschema.validate(e, lube_schema)
+        assert e["run_mode"] == "shadow" and e["mode"] == "ordinary"
+        assert e["shadow"]["level"] == 4 and e["shadow"]["pri_s"] < e["pri_s"]
+    want = ctl.store.shadow_summary(ctl.clock.time())
+    _run_until(ctl, sub, lambda ms: any(
+        m.topic.endswith("/state") and m.json().get("shadow") == want for m in ms))
+    state = [m.json() for m in sub.on("/state") if m.json().get("shadow")][-1]
+    StatePayload.model_validate(state)
+    jsonschema.validate(state, json.loads((schemas / "state.schema.json").read_text()))
+    assert state["shadow"]["cycles"] >= 2 and state["shadow"]["saving_pct"] > 0

@@ -2,7 +2,8 @@
 polls, `guidelube status` (text, --json, --shadow-report), `guidelube export cuts` and the
 web page's History make is caught as it runs (a trace on every SQLite connection they
 open), and its EXPLAIN QUERY PLAN shows no full scan of `cycles` or `cuts`. A scan that
-walks an index under a LIMIT (the last N cycles) stops after N rows and is allowed.
+walks an index under a LIMIT (the last N cycles) stops after N rows and is allowed, and so
+is a walk of a partial index (cycles_open holds the cycles still pumping, at most one).
 
 The database is benchmarks/history_db.py's (the generator of the year-long benchmark file),
 two days of it: a query plan does not depend on the size of the tables."""
@@ -48,6 +49,9 @@ def traced(monkeypatch):
 
 def _plan_problems(db: Path, statements: list[str]) -> list[str]:
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    # a partial index holds only its rows (cycles_open: the cycles still pumping): walking
+    # it is no scan of the table
+    partial = {r[1] for t in BIG for r in conn.execute(f"PRAGMA index_list({t})") if r[4]}
     problems = []
     checked = 0
     for sql in dict.fromkeys(statements):
@@ -59,7 +63,9 @@ def _plan_problems(db: Path, statements: list[str]) -> list[str]:
         checked += 1
         plan = [r[3] for r in conn.execute("EXPLAIN QUERY PLAN " + sql)]
         for line in plan:
-            if FULL_SCAN.search(line) and not ("USING" in line and "LIMIT" in sql.upper()):
+            bounded = "USING" in line and "LIMIT" in sql.upper()
+            if FULL_SCAN.search(line) and not bounded and not any(
+                    line.endswith(f"INDEX {name}") for name in partial):
                 problems.append(f"{sql}\n    -> {line}")
     conn.close()
     assert checked >= 5, statements  # the trace did catch the queries

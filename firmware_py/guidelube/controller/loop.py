@@ -496,7 +496,8 @@ class Controller:
             total=counters.get("total", {}).get("all", {}),
             forecast=reservoir_forecast(self.store, self.clock.time(),
                                         self.cfg.pump.reservoir_low_ml),
-            reservoir_low=bool(self.low_level.low))
+            reservoir_low=bool(self.low_level.low),
+            shadow=self.store.shadow_summary(self.clock.time()))
 
     def _telemetry(self, now: float) -> None:
         if self.link is None or not self.publisher.telemetry_due(self.clock.monotonic()):

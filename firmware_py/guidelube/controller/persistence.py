@@ -138,8 +138,8 @@ class CyclePersistence:
         resumed: close it with no oil, and say so (a bug or a damaged file, never normal).
         `snapshot`: the state to commit with each repair (the controller's, as of now)."""
         keep = state.cycle_no if state.phase is Phase.PUMPING else None
-        for c in self.store.cycles(limit=1000):
-            if c["status"] == "pumping" and c["cycle_no"] != keep:
+        for c in self.store.open_cycles():  # an index look-up, not the last 1000 records
+            if c["cycle_no"] != keep:
                 self.store.end_cycle(
                     CycleEnd(c["cycle_no"], now, "aborted", 0.0, 0.0, c["mode"], c["level"],
                              local_day(c["started_at"])), snapshot())

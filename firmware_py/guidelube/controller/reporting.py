@@ -73,9 +73,11 @@ def model_versions(loaded: Mapping[str, Mapping[str, Any]],
 def state_doc(*, software: str, mode: str, fallback: bool,
               models: dict[str, dict[str, Any]], alarms: list[str],
               today: Mapping[str, Any], total: Mapping[str, Any],
-              forecast: Mapping[str, Any], reservoir_low: bool) -> dict[str, Any]:
-    """What `state` says besides online/offline (StatePayload)."""
-    return {
+              forecast: Mapping[str, Any], reservoir_low: bool,
+              shadow: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What `state` says besides online/offline (StatePayload); `shadow` the shadow
+    ledger's summary once a shadow cycle is recorded (StateStore.shadow_summary)."""
+    return ({"shadow": dict(shadow)} if shadow is not None else {}) | {
         "software": software, "mode": mode,
         "effective_mode": "ordinary" if fallback else mode,
         "models": models,

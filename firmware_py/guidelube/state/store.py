@@ -447,6 +447,13 @@ class StateStore:
         ).fetchone()
         return dict(row) if row else None
 
+    def open_cycles(self) -> list[dict[str, Any]]:
+        """Every cycle record still 'pumping' (at most one in normal running), oldest first:
+        read through the cycles_open partial index, whatever the number of records."""
+        rows = self.conn.execute(
+            "SELECT * FROM cycles WHERE status = 'pumping' ORDER BY cycle_no").fetchall()
+        return [dict(r) for r in rows]
+
     def cycles(self, limit: int = 10, since: float | None = None) -> list[dict[str, Any]]:
         q = "SELECT * FROM cycles"
         args: tuple[Any, ...] = ()
