@@ -12,6 +12,9 @@ windows; a day: ~270 cycles). Both end now, so "today" and the last 7 days hold 
   stored state restored, the open cycles repaired, the last lubrication found, the
   retention prune, the models recorded, the first state document (the shadow summary
   included); on a fresh copy of the file each round, median.
+- start-up without the quick_check: the same with StateStore's start-up integrity check
+  (PRAGMA quick_check, which reads every page of the file: issue 21's damaged-file
+  detection) left out, to show what the rest of the start costs.
 - status: `guidelube status --json --db FILE` as a process, wall time, median.
 Each ratio is year / day, measured in the same run; the target is <= 1.2.
 """
@@ -56,7 +59,7 @@ def get_history_s(base: str) -> float:
     return dt
 
 
-def start_up_s(db: Path, tmp: Path) -> float:
+def start_up_s(db: Path, tmp: Path, integrity: bool = True) -> float:
     from controller_support import ScriptedMachine, base_config
     from guidelube.clock import SimulatedClock
     from guidelube.controller.loop import Controller
@@ -68,8 +71,14 @@ def start_up_s(db: Path, tmp: Path) -> float:
     cfg = base_config(tmp, state={"db_path": str(copy)})
     clock = SimulatedClock(time.time())
     models = ModelSet.load(cfg.models)
+    check = StateStore._check_integrity
+    if not integrity:  # the start's PRAGMA quick_check (issue 21), which reads every page
+        StateStore._check_integrity = lambda self: None  # type: ignore[method-assign]
     t = time.perf_counter()
-    store = StateStore(copy, machine="m1")
+    try:
+        store = StateStore(copy, machine="m1")
+    finally:
+        StateStore._check_integrity = check  # type: ignore[method-assign]
     ctl = Controller(cfg, ScriptedMachine(clock), clock, store, models, mode="shadow")
     ctl.start()
     ctl.state_doc()
@@ -109,14 +118,19 @@ def main() -> int:
     servers = {k: _hmi(v, tmp) for k, v in dbs.items()}
     bases = {k: "http://{}:{}".format(*s.address) for k, s in servers.items()}
     results: dict[str, dict[str, list[float]]] = {
-        m: {"day": [], "year": []} for m in ("GET /history", "start-up", "status --json")}
+        m: {"day": [], "year": []} for m in ("GET /history", "start-up",
+                                            "start-up without the quick_check",
+                                            "status --json")}
     try:
         for k in dbs:  # warm: the page's first read opens its connection
             get_history_s(bases[k])
         for _ in range(a.rounds):
             for k, db in dbs.items():  # interleaved: the same load on both
-                results["GET /history"][k].append(get_history_s(bases[k]))
+                for _ in range(5):
+                    results["GET /history"][k].append(get_history_s(bases[k]))
                 results["start-up"][k].append(start_up_s(db, tmp))
+                results["start-up without the quick_check"][k].append(
+                    start_up_s(db, tmp, integrity=False))
                 results["status --json"][k].append(status_s(db))
     finally:
         for s in servers.values():

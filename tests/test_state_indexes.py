@@ -135,3 +135,19 @@ def test_the_plan_check_catches_a_full_scan(history):
         "SELECT ended_at, oil_ml FROM cycles WHERE ended_at >= 0 ORDER BY ended_at",
         "SELECT * FROM cuts WHERE started_at >= 0 ORDER BY started_at"])
     assert [p.split("\n")[0] for p in problems] == scans
+
+
+def test_history_counters_read_the_newest_days_only(tmp_path):
+    """The page shows today, this week and the last 7 days: it reads the newest 8 day
+    counters (and every total, mode and level one), not a row per day since the start."""
+    db = tmp_path / "month.db"
+    make_history_db(db, days=30.0, shadow_days=0.0, end=1_800_000_000.0)
+    reader = HistoryReader(db)
+    got = reader.counters()
+    reader.close()
+    conn = sqlite3.connect(db)
+    days = sorted(r[0] for r in conn.execute("SELECT key FROM counters WHERE scope = 'day'"))
+    total = conn.execute("SELECT oil_ml FROM counters WHERE scope = 'total'").fetchone()[0]
+    conn.close()
+    assert len(days) >= 30 and sorted(got["day"]) == days[-8:]
+    assert got["total"]["all"]["oil_ml"] == total and set(got["level"]) == set("12345")

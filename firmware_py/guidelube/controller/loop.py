@@ -485,14 +485,15 @@ class Controller:
 
     def state_doc(self) -> dict[str, Any]:
         """What `state` says besides online/offline (guidelube.mqtt.payloads.StatePayload)."""
-        counters = self.store.counters()
+        today = local_day(self.clock.time())
+        counters = self.store.counters(day_keys=[today])
         models = reporting.model_versions(
             self.models.versions(),
             self.model_rollout.rollout.versions() if self.model_rollout is not None else {})
         return reporting.state_doc(
             software=__version__, mode=self.mode, fallback=bool(self.trust.fallback_reason),
             models=models, alarms=sorted(self.store.active_codes()),
-            today=counters.get("day", {}).get(local_day(self.clock.time()), {}),
+            today=counters.get("day", {}).get(today, {}),
             total=counters.get("total", {}).get("all", {}),
             forecast=reservoir_forecast(self.store, self.clock.time(),
                                         self.cfg.pump.reservoir_low_ml),

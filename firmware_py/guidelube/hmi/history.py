@@ -56,9 +56,15 @@ class HistoryReader:
                         d[k] = None
         return out
 
-    def counters(self) -> dict[str, dict[str, dict[str, float]]]:
+    def counters(self, days: int = 8) -> dict[str, dict[str, dict[str, float]]]:
+        """The oil counters: total, per mode, per level, and the newest `days` local days
+        (the page shows today, this week and the last 7 days): two index searches, the same
+        cost after a year of days as after one."""
         out: dict[str, dict[str, dict[str, float]]] = {}
-        for r in self._rows("SELECT * FROM counters ORDER BY scope, key"):
+        for r in self._rows(
+                "SELECT * FROM counters WHERE scope IN ('total', 'mode', 'level')"
+                " UNION ALL SELECT * FROM (SELECT * FROM counters WHERE scope = 'day'"
+                " ORDER BY key DESC LIMIT ?)", (days,)):
             out.setdefault(r["scope"], {})[r["key"]] = {
                 "oil_ml": r["oil_ml"], "on_s": r["on_s"], "cycles": r["cycles"]}
         return out

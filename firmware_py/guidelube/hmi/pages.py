@@ -340,7 +340,9 @@ def _shadow_rows(sh: Mapping[str, Any] | None) -> str:
     return "".join(out)
 
 
-MAX_CURVE_POINTS = 600
+# a line of the ~820 px chart needs no more points than a few pixels apart; fewer keeps the
+# page's cost the same for a long trial as for a day of one
+MAX_CURVE_POINTS = 200
 
 
 def shadow_chart_svg(curve: list[tuple[float, float, float]], *, width: int = 900,

@@ -74,24 +74,33 @@ def shadow_ledger(conn: sqlite3.Connection, now: float, *, recent: int = 5) -> d
     """The ledger (status --json's `shadow`): totals, per period, per would-be level, the
     undecided cycles by reason and the last `recent` shadow cycles side by side."""
     oil = "SUM(oil_ml), SUM(json_extract(shadow, '$.oil_ml'))"
-    row = conn.execute(f"SELECT COUNT(*), {oil}, MIN(started_at), MAX(started_at)"
-                       f" FROM cycles WHERE {_DECIDED}").fetchone()
-    doc = _figures(row[0], row[1], row[2])
-    doc.update({"first_at": row[3], "last_at": row[4]})
+    # one pass over the decided cycles (each record's JSON read once): the level mix, and
+    # the totals as its sum; the periods read only their own days through the index
+    levels: dict[str, Any] = {}
+    n, pumped, smart = 0, 0.0, 0.0
+    first: float | None = None
+    last_at: float | None = None
+    for r in conn.execute(
+            f"SELECT json_extract(shadow, '$.level') AS lvl, COUNT(*), {oil},"
+            f" MIN(started_at), MAX(started_at) FROM cycles WHERE {_DECIDED}"
+            " GROUP BY lvl ORDER BY lvl"):
+        levels["-" if r[0] is None else str(r[0])] = _figures(r[1], r[2], r[3])
+        n += int(r[1])
+        pumped += float(r[2] or 0.0)
+        smart += float(r[3] or 0.0)
+        first = r[4] if first is None else min(first, r[4])
+        last_at = r[5] if last_at is None else max(last_at, r[5])
+    doc = _figures(n, pumped, smart)
+    doc.update({"first_at": first, "last_at": last_at})
     periods: dict[str, Any] = {}
     for name, since in period_starts(now).items():
         if since is None:
-            periods[name] = _figures(row[0], row[1], row[2])
+            periods[name] = _figures(n, pumped, smart)
             continue
         r = conn.execute(f"SELECT COUNT(*), {oil} FROM cycles WHERE {_DECIDED}"
                          " AND started_at >= ?", (since,)).fetchone()
         periods[name] = _figures(r[0], r[1], r[2])
     doc["periods"] = periods
-    levels: dict[str, Any] = {}
-    for r in conn.execute(
-            f"SELECT json_extract(shadow, '$.level') AS lvl, COUNT(*), {oil} FROM cycles"
-            f" WHERE {_DECIDED} GROUP BY lvl ORDER BY lvl"):
-        levels["-" if r[0] is None else str(r[0])] = _figures(r[1], r[2], r[3])
     doc["levels"] = levels
     by_reason = dict.fromkeys(UNDECIDED_REASONS, 0)
     undecided_ml = 0.0

@@ -490,9 +490,20 @@ class StateStore:
         values = [float(v) for v in (ended, open_) if v is not None]
         return max(values) if values else None
 
-    def counters(self) -> dict[str, dict[str, dict[str, float]]]:
+    def counters(self, day_keys: list[str] | None = None
+                 ) -> dict[str, dict[str, dict[str, float]]]:
+        """Every counter; with `day_keys`, of the day scope only those days (the loop's
+        state and the refill forecast need a week, not a row per day since the start)."""
         out: dict[str, dict[str, dict[str, float]]] = {}
-        for r in self.conn.execute("SELECT * FROM counters ORDER BY scope, key"):
+        if day_keys is None:
+            rows = self.conn.execute("SELECT * FROM counters ORDER BY scope, key")
+        else:
+            marks = ", ".join("?" * len(day_keys)) or "NULL"
+            rows = self.conn.execute(
+                "SELECT * FROM counters WHERE scope IN ('total', 'mode', 'level') UNION ALL"
+                f" SELECT * FROM counters WHERE scope = 'day' AND key IN ({marks})",
+                tuple(day_keys))
+        for r in rows:
             out.setdefault(r["scope"], {})[r["key"]] = {
                 "oil_ml": r["oil_ml"],
                 "on_s": r["on_s"],
@@ -758,10 +769,11 @@ def reservoir_forecast(
     capacity = float(r["capacity_ml"] or 0.0)
     remaining = float(r["remaining_ml"] or 0.0)
     low = capacity * 0.1 if low_ml is None else float(low_ml)
-    days = store.counters().get("day", {})
     today = local_day(now)
-    first = min(days) if days else today
     span = [local_day(now - 86_400.0 * k) for k in range(1, FORECAST_DAYS + 1)]
+    days = store.counters(day_keys=span).get("day", {})
+    row = store.conn.execute("SELECT MIN(key) FROM counters WHERE scope = 'day'").fetchone()
+    first = row[0] if row is not None and row[0] is not None else today
     span = [d for d in span if d >= first and d != today]
     used = sum(float(days.get(d, {}).get("oil_ml", 0.0)) for d in span)
     daily = used / len(span) if span else None
