@@ -36,35 +36,33 @@ def _shadow(db: Any) -> dict[str, Any]:
     return json.loads(r.stdout)["shadow"]
 
 
-def _record_sums(db: Any) -> tuple[int, float, float]:
-    """(cycles, pumped, would-have) over the ended shadow cycles with a recorded decision,
-    straight from the records."""
+def _record_sums(db: Any, first_n: int | None = None) -> tuple[int, float, float]:
+    """(cycles, pumped, would-have) over the ended shadow cycles with a recorded decision
+    (the first `first_n` of them, in order), straight from the records."""
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     n, pumped, smart = 0, 0.0, 0.0
     for oil, shadow in conn.execute("SELECT oil_ml, shadow FROM cycles WHERE run_mode ="
-                                    " 'shadow' AND status != 'pumping'"):
-        if shadow is not None:
-            n += 1
-            pumped += oil
-            smart += json.loads(shadow)["oil_ml"]
+                                    " 'shadow' AND status != 'pumping' AND shadow IS NOT NULL"
+                                    " ORDER BY cycle_no"):
+        if first_n is not None and n == first_n:
+            break
+        n += 1
+        pumped += oil
+        smart += json.loads(shadow)["oil_ml"]
     conn.close()
     return n, pumped, smart
 
 
-def _page_figures(rig: Rig) -> tuple[str, dict[str, list[str]]]:
+def _page_figures(rig: Rig, driver: Any) -> tuple[str, dict[str, list[str]]]:
     """The History page's shadow line and oil-table rows, as a browser renders them."""
-    if HAVE_CHROMIUM:
-        driver = browser()
-        try:
-            driver.get(rig.base + "/history")
-            summary = driver.execute_script(
-                "const el = document.querySelector('#shadow-summary');"
-                "return el ? el.textContent : null")
-            rows = driver.execute_script(
-                "return Array.from(document.querySelectorAll('#oil tr')).slice(1)"
-                ".map(r => Array.from(r.cells).map(c => c.textContent))")
-        finally:
-            close_browser(driver)
+    if driver is not None:
+        driver.get(rig.base + "/history")
+        summary = driver.execute_script(
+            "const el = document.querySelector('#shadow-summary');"
+            "return el ? el.textContent : null")
+        rows = driver.execute_script(
+            "return Array.from(document.querySelectorAll('#oil tr')).slice(1)"
+            ".map(r => Array.from(r.cells).map(c => c.textContent))")
         return summary or "", {r[0]: r for r in rows}
     status, body = rig.get("/history")
     assert status == 200
@@ -79,36 +77,39 @@ def _page_figures(rig: Rig) -> tuple[str, dict[str, list[str]]]:
     return html.unescape(m.group(1)) if m else "", rows
 
 
+LINE = re.compile(r"shadow: (\d+) cycles, pumped ([\d.]+) ml, smart would have pumped "
+                  r"([\d.]+) ml \(([\d.]+) % less\)")
+
+
 @pytest.mark.timeout(900)
 def test_forty_minute_shadow_run_status_and_history_page_agree_with_the_records(tmp_path):
     rig = Rig(tmp_path, speed=20.0, poll_period_s=1.0, controller={"mode": "shadow"},
               control={"pause_s": 60.0, "ordinary_off_s": 60.0})
-    rig.start()
-    db = tmp_path / "state.db"
+    driver = browser() if HAVE_CHROMIUM else None
     try:
+        rig.start()
+        db = tmp_path / "state.db"
         t0 = rig.state()["time"]
         wait_until(lambda: rig.state()["time"] >= t0 + MACHINE_S, 900,
                    "40 minutes of machine time")
-        # the page while the controller runs: the same figures as status at that moment
-        # (read again when a cycle ended in between)
-        for _ in range(10):
-            before = _shadow(db)
-            summary, rows = _page_figures(rig)
-            after = _shadow(db)
-            if before["cycles"] == after["cycles"]:
-                break
-        else:
-            pytest.fail("a cycle ended during every page read")
-        shown = after
-        line = (f"shadow: {shown['cycles']} cycles, pumped {shown['pumped_ml']:.1f} ml, smart "
-                f"would have pumped {shown['smart_ml']:.1f} ml "
-                f"({shown['saving_pct']:.1f} % less)")
-        assert summary == line
+        # the page while the controller runs: its figures are those of the first N decided
+        # shadow cycles on record (records only grow), N the count it shows
+        summary, rows = _page_figures(rig, driver)
+        m = LINE.fullmatch(summary)
+        assert m, summary
+        n, pumped, smart = _record_sums(db, int(m.group(1)))
+        assert n == int(m.group(1)) >= 15
+        assert float(m.group(2)) == pytest.approx(pumped, abs=0.11)
+        assert float(m.group(3)) == pytest.approx(smart, abs=0.11)
+        assert float(m.group(4)) == pytest.approx(
+            100 * (1 - float(m.group(3)) / float(m.group(2))), abs=0.051)
         total = rows["shadow, smart would have: total"]
-        assert total[1:] == [str(shown["cycles"]), f"{shown['smart_ml']:.1f} ml",
-                             f"{shown['pumped_ml']:.1f} ml", f"{shown['saving_pct']:.1f} %"]
+        assert total[1:] == [m.group(1), f"{m.group(3)} ml", f"{m.group(2)} ml",
+                             f"{m.group(4)} %"]
     finally:
         rig.stop()
+        if driver is not None:
+            close_browser(driver)
     assert "Traceback" not in rig.log()
     sh = _shadow(db)
     n, pumped, smart = _record_sums(db)
