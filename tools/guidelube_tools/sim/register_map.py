@@ -7,8 +7,10 @@ profiles, signals), so the simulator is the controller's wiring's virtual twin: 
 ADAM-6017 gives for that voltage. Encoding is the exact inverse of the conversion the
 profiles document (guidelube.io.profiles), words through guidelube.io.codec.encode. Every
 channel of every group of a device's profile exists on the wire (unwired thermocouple
-channels read the open-circuit code, unwired analog inputs 0 V), as do the profile's
-watchdog registers; raw-addressed signals (a PLC) get exactly their registers.
+channels read the open-circuit code, unwired analog inputs 0 V); raw-addressed signals (a
+PLC) get exactly their registers. A module's watchdog and range-code registers are not
+here: the module emulation builds them from the module's manual (manuals.py, wago.py), so
+that the profile being checked is not its own proof.
 
 A profile channel knows its module's own range (raw counts over mA, V or C), so a value is
 served as the module would show it, out of its range too: a 4-20 mA loop below 4 mA reads
