@@ -160,8 +160,19 @@ def handled(errs: list[Path]) -> int:
     return total
 
 
-def wait_handled(errs: list[Path], n: int, procs: list[subprocess.Popen[bytes]]) -> None:
-    while handled(errs) < n:
+def stored(errs: list[Path]) -> int:
+    total = 0
+    for e in errs:
+        lines = [ln for ln in e.read_text().splitlines() if ln.startswith("{")]
+        total += json.loads(lines[-1])["stored"] if lines else 0
+    return total
+
+
+def wait_handled(errs: list[Path], n: int, procs: list[subprocess.Popen[bytes]],
+                 events: int) -> None:
+    """Until n messages were handled and `events` stored (a redelivery can make the
+    first true before the second)."""
+    while handled(errs) < n or stored(errs) < events:
         for p in procs:
             assert p.poll() is None, f"recorder exited {p.returncode}"
         time.sleep(0.05)
@@ -258,7 +269,7 @@ def bench_load(pg: PgCluster, url: str, machines: int, days: int, backlog_days: 
         out["backlog_messages"] = published["messages"]
         t = time.perf_counter()
         procs = [recorder(broker.port, url, n, e) for n, e in zip(names, errs, strict=True)]
-        wait_handled(errs, backlog, procs)
+        wait_handled(errs, backlog, procs, published["events"])
         out["catch_up_s"] = time.perf_counter() - t
         # live: the rest while the recorders run
         before = published["messages"]
@@ -270,7 +281,7 @@ def bench_load(pg: PgCluster, url: str, machines: int, days: int, backlog_days: 
         pub.close()
         out["live_publish_s"] = time.perf_counter() - t
         total = published["events"] + published["duplicates"]
-        wait_handled(errs, total, procs)
+        wait_handled(errs, total, procs, published["events"])
         out["live_s"] = time.perf_counter() - t
         out["live_events"] = total - backlog
         out["live_messages"] = published["messages"] - before
@@ -284,7 +295,9 @@ def bench_load(pg: PgCluster, url: str, machines: int, days: int, backlog_days: 
 def check(url: str, truth: Truth, published: dict[str, int], counts: list[dict[str, int]]
           ) -> dict[str, Any]:
     assert sum(c["stored"] for c in counts) == published["events"]
-    assert sum(c["duplicates"] for c in counts) == published["duplicates"]
+    # at least the publisher's duplicates: the broker may deliver again what a recorder had
+    # not acknowledged when its connection dropped (at-least-once), never fewer
+    assert sum(c["duplicates"] for c in counts) >= published["duplicates"]
     done = subprocess.run([*CLI, "fleet", "oil", "--db", url, "--since", "2026-10-01",
                            "--json"], capture_output=True, text=True, check=True)
     report = {f"{r['machine']} {r['day']}": r for r in json.loads(done.stdout)}
@@ -327,6 +340,39 @@ def bench_reports(url: str, days: int) -> dict[str, float]:
                        capture_output=True, check=True)
         walls.append(time.perf_counter() - t)
     out["oil_command_s"] = statistics.median(walls)
+    return out
+
+
+def bench_month(pg: PgCluster) -> dict[str, float]:
+    """30 days of 500 machines made in SQL (4.32 M lube events, 288 a machine-day, in the
+    November partition) and their rollup built from them by the store's own aggregate:
+    `fleet oil` on the size the issue names, without waiting for the broker to carry it."""
+    from guidelube_tools.fleet.store import PG_ROLLUP_AGG, ROLLUP_COLUMNS
+
+    db = pg.create_database()
+    url = pg.url(db)
+    PostgresStore(url).close()
+    with psycopg.connect(url, autocommit=True) as c:
+        c.execute("CREATE TABLE guidelube_events_p2026_11 PARTITION OF guidelube_events"
+                  " FOR VALUES FROM ('2026-11-01+00') TO ('2026-12-01+00')")
+        t = time.perf_counter()
+        c.execute(
+            "INSERT INTO guidelube_events (time, event_id, site, machine, kind, seq, mode,"
+            " level, oil_ml, baseline_ml, run_s, payload, received_at)"
+            " SELECT %s::timestamptz + (i * 300 + m %% 300) * interval '1 second',"
+            " 'm' || m || '-' || i, 'site' || (m %% 4), 'm' || lpad(m::text, 3, '0'), 'lube',"
+            " i, CASE WHEN (i + m) %% 5 = 0 THEN 'ordinary' ELSE 'smart' END, 2,"
+            " 9 + (i * 7 + m) %% 450 / 10.0, 29.5, 300, NULL, now()"
+            " FROM generate_series(0, 8639) i, generate_series(0, 499) m",
+            (datetime.fromtimestamp(START, UTC),))
+        c.execute("INSERT INTO guidelube_oil_daily (" + ROLLUP_COLUMNS + ") SELECT "
+                  + PG_ROLLUP_AGG + " FROM guidelube_events GROUP BY 1, 2")
+        load_s = time.perf_counter() - t
+        c.execute("VACUUM ANALYZE")
+        n = c.execute("SELECT count(*) FROM guidelube_events").fetchone()[0]
+    out = {"month_events": float(n), "month_load_s": load_s}
+    out.update({f"month_{k}": v for k, v in bench_reports(url, 30).items()})
+    pg.drop_database(db)
     return out
 
 
@@ -381,11 +427,17 @@ def main() -> int:
     p.add_argument("--backlog-days", type=int, default=3)
     p.add_argument("--ingest-events", type=int, default=100_000)
     p.add_argument("--year-raw-machines", type=int, default=20)
+    p.add_argument("--only-load", action="store_true", help="the broker load and its check only")
     a = p.parse_args()
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, PgCluster(durable=True) as pg:
-        res["ingest"] = bench_ingest(pg, a.ingest_events)
-        print(json.dumps(res["ingest"]), flush=True)
+        if not a.only_load:
+            res["ingest"] = bench_ingest(pg, a.ingest_events)
+            print(json.dumps(res["ingest"]), flush=True)
+            res["month"] = bench_month(pg)
+            print(json.dumps(res["month"]), flush=True)
+            res["year"] = bench_year(pg, a.year_raw_machines)
+            print(json.dumps(res["year"]), flush=True)
         db = pg.create_database()
         url = pg.url(db)
         load = bench_load(pg, url, a.machines, a.days, a.backlog_days, Path(tmp))
@@ -395,8 +447,6 @@ def main() -> int:
         print(json.dumps(res["check"]), flush=True)
         res["reports"] = bench_reports(url, a.days)
         print(json.dumps(res["reports"]), flush=True)
-        res["year"] = bench_year(pg, a.year_raw_machines)
-        print(json.dumps(res["year"]), flush=True)
     res["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"
     print(json.dumps(res, indent=1))
     return 0

@@ -98,8 +98,12 @@ def test_500_machines_published_at_least_once_are_recorded_once_and_oil_is_exact
             published = json.loads(truth_file.read_text())
             total = published["events"] + published["duplicates"]
             assert published["events"] == 4000 and published["duplicates"] >= 200
+            # every message handled, and every event stored (a redelivery can make the
+            # first true before the second)
             wait_until(lambda: sum(last_counts(e)["stored"] + last_counts(e)["duplicates"]
-                                   for e in errs) >= total, "every event handled", procs)
+                                   for e in errs) >= total
+                       and sum(last_counts(e)["stored"] for e in errs) >= published["events"],
+                       "every event handled", procs)
             counts = stop_all(procs)
         finally:
             for p in procs:
@@ -107,7 +111,9 @@ def test_500_machines_published_at_least_once_are_recorded_once_and_oil_is_exact
                     p.kill()
                     p.communicate(timeout=10)
     assert sum(c["stored"] for c in counts) == published["events"]
-    assert sum(c["duplicates"] for c in counts) == published["duplicates"]
+    # at least the publisher's duplicates: the broker may deliver again what a recorder had
+    # not acknowledged when its connection dropped (at-least-once), never fewer
+    assert sum(c["duplicates"] for c in counts) >= published["duplicates"]
     assert all(c["stored"] > 0 for c in counts), counts  # both recorders took a share
     with psycopg.connect(pg_url) as conn:
         n, machines = conn.execute(
@@ -170,12 +176,13 @@ def _refused_batch(tmp_path: Path, pg_url: str, pg_cluster: Any) -> None:
         again = recorder(broker.port, rec_url, name, err)
         try:
             wait_until(lambda: last_counts(err)["stored"] + last_counts(err)["duplicates"]
-                       >= total, "the redelivered events", [again], 120)
+                       >= total and last_counts(err)["stored"] >= published["events"],
+                       "the redelivered events", [again], 120)
             (counts,) = stop_all([again])
         finally:
             if again.poll() is None:
                 again.kill()
                 again.communicate(timeout=10)
     assert counts["stored"] == published["events"] == 200
-    assert counts["duplicates"] == published["duplicates"]
+    assert counts["duplicates"] >= published["duplicates"]
     check_oil_against_truth(pg_url, published["truth"])
