@@ -215,7 +215,10 @@ def test_signal_while_pumping_switches_the_relay_off_and_exits_0(tmp_path, sig):
         sim.stop()
 
 
-def test_unreadable_state_file_is_one_line_and_the_relay_is_switched_off_first(tmp_path):
+def test_a_damaged_state_file_is_moved_aside_the_relay_switched_off_first_and_run_goes_on(
+        tmp_path):
+    # issue 21: nothing at start is fatal but a config the box cannot run; a damaged state
+    # database is kept for analysis and the controller runs on (it used to exit 2 here)
     clock = ScaledClock(1.0)
     sim = SimServer(parse_config(sim_controller_data(tmp_path, 1)).io, clock=clock,
                     schedule=default_schedule(job_s=600.0))
@@ -226,10 +229,10 @@ def test_unreadable_state_file_is_one_line_and_the_relay_is_switched_off_first(t
         (tmp_path / "state.db").write_bytes(b"not a database " * 200)
         cfg = tmp_path / "lathe.toml"
         cfg.write_text(toml_dumps(data))
-        r = _cli("run", "--config", str(cfg))
-        assert r.returncode == 2
-        assert "cannot open state database" in r.stderr
-        assert r.stderr.strip().splitlines()[-1].startswith("guidelube: ")
+        r = _cli("run", "--config", str(cfg), "--duration", "3")
+        assert r.returncode == 0, r.stderr
+        assert "Traceback" not in r.stderr
         assert sim.served()["pump_relay"] is False
+        assert list(tmp_path.glob("state.db.damaged-*")), sorted(p.name for p in tmp_path.iterdir())
     finally:
         sim.stop()
