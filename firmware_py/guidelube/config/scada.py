@@ -17,7 +17,8 @@ class ScadaConfig(Section):
     """The unit identifier the box answers to (0 and 255 are answered as well: many
     clients send them to a TCP device)."""
     max_clients: int = Field(4, ge=1, le=32)
-    """Connections served at once; a further one is closed at once."""
+    """Connections served at once; a further one closes the quietest (one that has had no
+    request answered first, then the one answered longest ago) to make room."""
     idle_timeout_s: float = Field(60.0, gt=0, le=3600)
     """A connection that sends no request for this long is closed, s."""
 

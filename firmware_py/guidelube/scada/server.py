@@ -11,7 +11,12 @@ header, functions 3 (holding registers) and 4 (input registers), both answering 
 image (registers.py); every other function, writes included, is refused with exception 1
 (illegal function), an address outside the table with 2, a quantity outside 1..125 with 3,
 a frame with a bad protocol id or length closes the connection. At most `max_clients`
-connections are served; an idle one is closed after `idle_timeout_s`."""
+connections are served; an idle one is closed after `idle_timeout_s`. A connection beyond
+`max_clients` closes the quietest one to make room: first those that have not had a request
+answered (oldest first), then the one answered longest ago. Modbus has no login, so the
+slots cannot be kept for the SCADA; this keeps them from whoever only holds them (four
+connections that sent nothing, or a byte a minute, locked every client out for as long as
+they were held)."""
 
 from __future__ import annotations
 
@@ -112,7 +117,11 @@ class ScadaServer:
         self._sock: socket.socket | None = None
         self._closed = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._conns: set[socket.socket] = set()
+        # each served connection: [answered requests, when the last was answered (or the
+        # connection accepted), monotonic s] (under _lock)
+        self._conns: dict[socket.socket, list[float]] = {}
+        self._said_at: dict[str, float] = {}  # when each kind of admission was last logged
+        self._since_said: dict[str, int] = {}
 
     # -- the image --------------------------------------------------------------------
     def image(self) -> list[int]:
@@ -182,14 +191,49 @@ class ScadaServer:
                 continue
             except OSError:
                 return
-            if not self._clients.acquire(blocking=False):
-                log.warning("scada: %s refused: %d clients already", peer[0],
-                            self.cfg.max_clients)
+            if not self._clients.acquire(blocking=False) and not self._make_room(peer[0]):
+                self._refused(peer[0])
                 conn.close()
                 continue
+            with self._lock:
+                self._conns[conn] = [0, time.monotonic()]
             t = threading.Thread(target=self._serve, args=(conn,), daemon=True,
                                  name="guidelube-scada-client")
             t.start()
+
+    def _make_room(self, newcomer: str) -> bool:
+        """Close the quietest connection and take its slot (True), or find none (False)."""
+        with self._lock:
+            if not self._conns:
+                return False
+            victim = min(self._conns, key=lambda c: (self._conns[c][0] > 0, self._conns[c][1]))
+        try:
+            peer = victim.getpeername()[0]
+        except OSError:
+            peer = "?"
+        try:
+            victim.shutdown(socket.SHUT_RDWR)  # its thread sees the end and frees the slot
+        except OSError:
+            pass
+        if not self._clients.acquire(timeout=2.0):
+            return False
+        self._say("room", logging.INFO, "scada: the quietest connection (%s) closed to make"
+                  " room for %s (%d clients at most)", peer, newcomer, self.cfg.max_clients)
+        return True
+
+    def _refused(self, peer: str) -> None:
+        self._say("refused", logging.WARNING, "scada: %s refused: %d clients already", peer,
+                  self.cfg.max_clients)
+
+    def _say(self, kind: str, level: int, message: str, *args: object) -> None:
+        """Logged at most once a minute per kind, with how many since (a connection flood
+        is not a log flood)."""
+        self._since_said[kind] = self._since_said.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._said_at.get(kind, -float("inf")) >= 60.0:
+            log.log(level, message + " (%d times in the last minute)", *args,
+                    self._since_said[kind])
+            self._said_at[kind], self._since_said[kind] = now, 0
 
     def _recv(self, conn: socket.socket, n: int) -> bytes | None:
         buf = b""
@@ -202,10 +246,8 @@ class ScadaServer:
 
     def _serve(self, conn: socket.socket) -> None:
         conn.settimeout(self.cfg.idle_timeout_s)
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        with self._lock:
-            self._conns.add(conn)
         try:
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             while not self._closed.is_set():
                 head = self._recv(conn, 7)
                 if head is None:
@@ -218,11 +260,16 @@ class ScadaServer:
                     return
                 reply = self.answer(unit, pdu)
                 conn.sendall(struct.pack(">HHHB", tid, 0, len(reply) + 1, unit) + reply)
+                with self._lock:
+                    served = self._conns.get(conn)
+                    if served is not None:
+                        served[0] += 1
+                        served[1] = time.monotonic()
         except (OSError, TimeoutError):
             return
         finally:
             with self._lock:
-                self._conns.discard(conn)
+                self._conns.pop(conn, None)
             conn.close()
             self._clients.release()
 
