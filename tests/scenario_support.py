@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import random
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,7 @@ class ModelIO:
         self.pump_relay, self.alarm_output = roles.pump_relay, roles.alarm_output
         self.pump_device = self.signals[self.pump_relay].device
         self.watchdog_s = cfg.io.devices[self.pump_device].watchdog_timeout_s
+        self._restarts_seen = 0
 
     def reachable(self, device: str) -> bool:
         faults = self.sim.faults
@@ -84,18 +85,34 @@ class ModelIO:
         for name, sig in self.signals.items():
             v = values.get(name)
             if not reachable[sig.device]:
-                out[name] = Reading(name, None, "", Quality.timeout, now, "no reply (model)")
+                r = Reading(name, None, "", Quality.timeout, now, "no reply (model)")
             elif faults.has("garbage-values", sig.device):
-                out[name] = Reading(name, None, "", Quality.out_of_range, now, "garbage")
+                r = Reading(name, None, "", Quality.out_of_range, now, "garbage")
             elif faults.has("thermocouple-open", name):
-                out[name] = Reading(name, None, "", Quality.open_circuit, now, "open circuit")
+                r = Reading(name, None, "", Quality.open_circuit, now, "open circuit")
             elif faults.get("loop-current", name) is not None:
-                out[name] = Reading(name, None, "", Quality.loop_fault, now, "loop current")
+                r = Reading(name, None, "", Quality.loop_fault, now, "loop current")
             elif v is None:
-                out[name] = Reading(name, None, "", Quality.unknown, now, "not simulated")
+                r = Reading(name, None, "", Quality.unknown, now, "not simulated")
             else:
-                out[name] = Reading(name, v, sig.unit, Quality.good, now)
+                r = Reading(name, v, sig.unit, Quality.good, now)
+            # taken now on the monotonic clock too (the pump driver judges a relay read
+            # after its ON by it, as it does the adapter's readings)
+            out[name] = replace(r, mono=self.clock.monotonic())
         return out
+
+    def watchdog_status(self) -> dict[str, Any]:
+        """The relay module's watchdog as the adapter's check sees it: a module restart
+        stops it, the next check finds it stopped and arms it again (io.watchdog)."""
+        from guidelube.io.watchdog import WatchdogStatus
+
+        restarts = self.sim.module_restarts.get(self.pump_device, 0)
+        detail = "armed"
+        if restarts != self._restarts_seen:
+            self._restarts_seen = restarts
+            detail = "found stopped (module restart?); armed again"
+        return {self.pump_device: WatchdogStatus(self.pump_device, "model", "armed", detail,
+                                                 self.clock.monotonic())}
 
     def write_coil(self, name: str, on: bool) -> Reading:
         now = self.clock.time()
@@ -281,6 +298,13 @@ def _run(sc: Scenario, cfg: Any, clock: SimulatedClock, sim: SimServer, ctl: Con
     if sc.alarms is not None and raised != set(sc.alarms):
         out.append(f"alarms raised {sorted(raised)}, expected {sorted(sc.alarms)}")
     cycles = list(reversed(store.cycles(limit=100_000)))
+    # oil is what the relay did: the relay guard's ledger (its confirmed ON time, what a
+    # record must come from) is the simulated pump's relay ON time within 2 %
+    known_ml = ctl.relay.delivered_s() * cfg.control.pump_flow_ml_min / 60.0
+    pumped_ml = sim.machine.pump.on_time_s_total * cfg.control.pump_flow_ml_min / 60.0
+    if abs(known_ml - pumped_ml) > 0.02 * max(pumped_ml, 1.0):
+        out.append(f"the relay guard counts {known_ml:.1f} ml, the pump delivered "
+                   f"{pumped_ml:.1f} ml (more than 2 % apart)")
     c = store.counters()["total"]["all"]
     oil = sum(x["oil_ml"] or 0.0 for x in cycles if x["status"] != "pumping")
     if abs(c["oil_ml"] - oil) > 1e-6 or c["cycles"] != sum(
@@ -315,6 +339,11 @@ FAULT_KINDS: list[tuple[str, str | None, str]] = [
     ("low-level", "low_level", "debounce"),
     ("pressure-never-builds", "pressure_not_reached", "cycle"),
     ("pressure-stuck-closed", "pressure_before_start", "cycle"),
+    # issue 21: a Z clamp fallen off reads 0 A, good quality, while the spindle works
+    ("signal-value:z_current:0", "sensor_current", "poll"),
+    # a relay module restart: its outputs drop, its watchdog is armed again at the next
+    # check; no alarm unless a pump phase was running (then pump_relay_dropped)
+    ("module-restart:pump", None, ""),
 ]
 
 

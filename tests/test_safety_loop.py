@@ -185,12 +185,33 @@ def test_a_shortened_pause_brings_the_next_cycle_sooner():
 
     control = ControlConfig(ordinary_on_s=10.0, ordinary_off_s=300.0)
     cycle = LubricationCycle(control)
-    cycle.tick(0.0, lambda: ordinary_decision(control))
-    cycle.tick(10.0, lambda: None)
+    cycle.start(0.0, ordinary_decision(control))
+    cycle.advance(10.0)
     assert cycle.state.phase is Phase.PAUSING and cycle.state.until == 310.0
     cycle.shorten_pause(12.0)
     assert cycle.state.until == 22.0
     cycle.shorten_pause(500.0)  # never longer than planned
     assert cycle.state.until == 22.0
-    assert [t.kind for t in cycle.tick(22.0, lambda: ordinary_decision(control))] == [
-        "cycle_started"]
+    cycle.advance(22.0)
+    started = cycle.start(22.0, ordinary_decision(control))
+    assert started is not None and started.kind == "cycle_started"
+
+
+# -- the rules in the loop -------------------------------------------------------------------
+def test_a_cut_at_max_on_s_after_a_stall_is_an_alarm(tmp_path):
+    cfg = base_config(tmp_path, control={"ordinary_on_s": 10.0, "ordinary_off_s": 300.0},
+                      controller={"mode": "ordinary", "poll_period_s": 1.0},
+                      pump={"max_on_s": 60.0, "min_off_s": 0.0})
+    clock = SimulatedClock(1_800_000_000.0)
+    io = ScriptedMachine(clock)
+    ctl, store = _controller(cfg, clock, io)
+    try:
+        ctl.step()  # the cycle starts, the relay goes ON
+        assert io.coils["pump_relay"] is True
+        clock.advance(402.0)  # the loop stalls (SIGSTOP) with the pump ON
+        ctl.relay.check()  # the guard's own thread wakes first and cuts it
+        ctl.step()
+        assert "max_on_cut" in store.active_codes()
+        assert abs(ctl.relay.delivered_s() - 402.0) < 1e-6  # the ledger has the truth
+    finally:
+        ctl.close()

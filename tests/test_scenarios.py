@@ -40,9 +40,7 @@ def test_the_fault_kinds_cover_every_fault_the_simulator_has():
     from guidelube_tools.sim.faults import FAULT_NAMES
 
     assert {spec.split(":")[0] for spec, _, _ in FAULT_KINDS} >= set(FAULT_NAMES) - {
-        "loop-current",  # a 4-20 mA loop: the sim wiring has none (issue 14's profiles)
-        # issue 21's: in the soak once the loop's rules for them are in (see its CHANGELOG)
-        "signal-value", "module-restart"}
+        "loop-current"}  # a 4-20 mA loop: the sim wiring has none (issue 14's profiles)
 
 
 def test_a_fault_free_24_hour_mixed_shift_raises_no_alarm_and_never_runs_dry(tmp_path):

@@ -65,6 +65,14 @@ def lube_now(ctl: Controller, args: dict[str, Any]) -> dict[str, Any]:
             or not 0 < secs <= max_on_s):
         raise InputError(f"lube-now seconds = {secs!r}: must be > 0 and <= {max_on_s:g} "
                          "([pump] max_on_s)")
+    wait_s = ctl.relay.ready_in()
+    if wait_s > 0:
+        # the relay guard would refuse the ON: say so now instead of recording oil that
+        # would never come (oil is what the relay did)
+        why = (f"the pump rests for [pump] min_off_s = {ctl.cfg.pump.min_off_s:g} s after "
+               f"its last OFF: {wait_s:.0f} s left" if wait_s != float("inf")
+               else "the relay's last OFF is not confirmed")
+        raise GuidelubeError(f"lube-now: refused by the relay guard ({why}); nothing changed")
     ctl.manual_cycle(float(secs))
     return {"ok": True, "seconds": float(secs)}
 

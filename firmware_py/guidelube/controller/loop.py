@@ -48,6 +48,13 @@ from guidelube.controller.observation import MachineObserver
 from guidelube.controller.outputs import AlarmOutput, MachineIO, Publisher, PumpDriver
 from guidelube.controller.persistence import CyclePersistence
 from guidelube.controller.records import CycleRecorder
+from guidelube.controller.safety import (
+    SENSOR_CURRENT,
+    WATCHDOG_ALARM,
+    judge_currents,
+    judge_watchdogs,
+    unjudged_restored,
+)
 from guidelube.controller.sdnotify import SdNotifier
 from guidelube.controller.shutdown import Shutdown
 from guidelube.controller.supervisors import (
@@ -130,6 +137,11 @@ class Controller:
         self._fault_cause: str | None = None
         self._skip_reason = ""
         self._deferred: list[Callable[[], None]] = []
+        self._trips_seen = 0  # relay guard cuts at max_on_s already alarmed
+        self._restored_alarms: set[str] = set()  # active at start, not yet judged again
+        # polls before a restored alarm no rule raised again is cleared: the slowest
+        # per-poll rule (the low-level switch's debounce) has judged by then
+        self._judge_restored_after = max(3, config.pump.low_level_debounce + 1)
         self._applying = 0  # supervisor actions after this tick's transitions
         self._started = False
         self.publisher = Publisher(config.controller.telemetry_period_s)
@@ -154,6 +166,9 @@ class Controller:
             log.error("pump relay OFF not confirmed at start; the watchdog keeps trying")
         now = self.clock.time()
         self.recorder.wall_offset = now - self.clock.monotonic()
+        # an alarm is a judgement, not a memory: what is active now is judged again at the
+        # first polls, and what no rule raises again is cleared (controller/safety.py)
+        self._restored_alarms = set(self.store.active_codes())
         restored = self.persistence.restore(now)
         if restored.cycle is not None:
             self._fault_cause, self.job = restored.fault_cause, restored.job
@@ -250,14 +265,17 @@ class Controller:
         self.recorder.check_wall_step(now, self.clock.monotonic())
         self.ticks += 1
         self.readings = self.io.read_all()
-        self.signals = SignalView.judge(self.readings, now=now, mono=tick_mono,
-                                        stale_after_s=self.cfg.supervision.stale_after_s)
+        self.signals = self._evidence_of_work(SignalView.judge(
+            self.readings, now=now, mono=tick_mono,
+            stale_after_s=self.cfg.supervision.stale_after_s), now)
+        self._check_watchdogs(now)
         self._observe(now)
         for cmd in self.commands.drain():
             run_command(self, cmd)  # never raises: a failing command is an error reply
         self._cycle_tick(now)
         self._drive_pump(now)
         self.persistence.check_storage(now)
+        self._judge_restored(now)
         self.alarm_output.update(bool(self.store.active_codes()), self.signals)
         self._telemetry(now)
         for observe in self.tick_observers:
@@ -267,6 +285,50 @@ class Controller:
                 log.exception("tick observer failed")
 
     # -- signals ------------------------------------------------------------------------
+    def _evidence_of_work(self, view: SignalView, now: float) -> SignalView:
+        """Evidence of work beats evidence of rest (controller/safety.py): a feed-axis
+        current at zero while the spindle or the other axis works is a dead clamp, alarmed
+        as `sensor_current` at this poll; its value is then unknown for every part that
+        reads it (motion unknown: the timer; the decision falls back)."""
+        sig, sup = self.sig, self.cfg.supervision
+        roles = {"z_current": sig.z_current, "x_current": sig.x_current,
+                 "spindle_current": sig.spindle_current}
+        verdict = judge_currents(
+            {role: view.value(name) for role, name in roles.items() if name},
+            dead_a=sup.dead_current_a, feed_work_a=self.cfg.cutting.motion_current_a,
+            spindle_work_a=sup.spindle_work_a)
+        if not verdict.dead:
+            self.store.clear_alarm(SENSOR_CURRENT, now)
+            return view
+        self.store.raise_alarm(SENSOR_CURRENT, verdict.message, now)
+        values, problems = dict(view.values), dict(view.problems)
+        for role, why in verdict.dead.items():
+            values[roles[role]] = None
+            problems[roles[role]] = why
+        return replace(view, values=values, problems=problems)
+
+    def _judge_restored(self, now: float) -> None:
+        if not self._restored_alarms or self.ticks < self._judge_restored_after:
+            return
+        for code in sorted(unjudged_restored(self._restored_alarms, self.store.asserted)):
+            if self.store.clear_alarm(code, now):
+                log.info("alarm %s (active before the restart) cleared: its cause is gone",
+                         code)
+        self._restored_alarms = set()
+
+    def _check_watchdogs(self, now: float) -> None:
+        """The last line holds: every poll, each module watchdog the box arms is judged
+        from the adapter's check of it (the adapter re-arms one a module restart
+        stopped); alarmed while any is not armed."""
+        statuses = getattr(self.io, "watchdog_status", None)
+        if statuses is None:
+            return
+        problem = judge_watchdogs(statuses())
+        if problem is None:
+            self.store.clear_alarm(WATCHDOG_ALARM, now)
+        else:
+            self.store.raise_alarm(WATCHDOG_ALARM, problem, now)
+
     def conditions(self, now: float | None = None) -> dict[str, float | None]:
         """This tick's cutting conditions (decider.cutting_conditions)."""
         return self.observer.conditions(self.signals, self.job,
@@ -317,9 +379,13 @@ class Controller:
         mono = self.clock.monotonic()
         transitions = self.cycle.advance(mono)
         record: DecisionRecord | None = None
-        if self.cycle.wants_decision:
-            record = self._decide(now)
-        started = self.cycle.start(mono, record.decision if record is not None else None)
+        started = None
+        # a pump phase the relay guard would refuse (min_off_s after the last OFF, an OFF
+        # not read back) is not started: it would pump nothing (oil is what the relay did)
+        if self.relay.ready_in() <= 0.0:
+            if self.cycle.wants_decision:
+                record = self._decide(now)
+            started = self.cycle.start(mono, record.decision if record is not None else None)
         if started is not None:
             transitions.append(started)
         self._apply(transitions, now, record)
@@ -450,7 +516,12 @@ class Controller:
             # the guard cut the pump at max_on_s: end the phase so records match the pump
             self._apply(self.cycle.stop_pumping(self.clock.monotonic(), "max_on_s reached"),
                         now)
-            self.store.raise_alarm("max_on_cut", "pump cut by the relay guard at max_on_s", now)
+        if self.relay.trips > self._trips_seen:
+            # every cut is an alarm, also one whose phase had ended meanwhile (a loop
+            # stalled with the relay ON: its guard thread cut it, the log is not enough)
+            self._trips_seen = self.relay.trips
+            self.store.raise_alarm("max_on_cut", "pump cut by the relay guard at max_on_s "
+                                   f"({self.cfg.pump.max_on_s:g} s)", now)
         self.view["pump_on"] = on
         self.pump.supervise(want, on, self.signals, self.store, now)
 

@@ -80,6 +80,8 @@ class PumpDriver:
             return
         if seen.mono is None or seen.mono <= st.on_since:
             return  # read before this ON was written: says nothing of it
+        # the delivery ledger ends a period the module dropped at the last ON read
+        self.relay.observed(bool(seen.value), seen.mono)
         if bool(seen.value):
             alarms.clear_alarm("pump_relay_dropped", now)
             return

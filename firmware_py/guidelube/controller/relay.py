@@ -144,6 +144,18 @@ class RelayGuard:
             self._note_on_confirmed(now)
             return True
 
+    def ready_in(self) -> float:
+        """Seconds until an ON request would be let through (0: now); inf while an OFF has
+        not read back or a cut at max_on_s is not yet followed by an OFF request. The
+        cycle does not start a pump phase the guard would refuse."""
+        with self._lock:
+            if self._tripped or self._off_pending_since is not None:
+                return float("inf")
+            if self._on or self._off_since is None:
+                return 0.0
+            left = self.min_off_s - (self._clock.monotonic() - self._off_since)
+            return max(0.0, left)
+
     # -- the delivery ledger --------------------------------------------------------------
     def _note_on_confirmed(self, now: float) -> None:
         if self._confirmed and self._on_confirmed_at is None:

@@ -13,7 +13,8 @@ at every phase end (docs/controller.md, "Safety rules").
   at this poll's check is an alarm until it is again.
 - `RESTORED_LATCHING`: the alarms that keep waiting for an acknowledgement after a restart;
   every other alarm restored at start is judged again by its rule at the first polls and
-  cleared when its cause is gone (an alarm is a judgement, not a memory).
+  cleared when its cause is gone (an alarm is a judgement, not a memory):
+  `unjudged_restored` names those no rule of this process raised again.
 """
 
 from __future__ import annotations
@@ -29,6 +30,10 @@ RESTORED_LATCHING = frozenset({
     "pressure_not_reached", "pressure_before_start", "relay_stuck", "max_on_cut",
     "cycle_record_repaired", "state_reset",
 })
+
+# alarms judged at each cycle's decision (raised or cleared there), not at every poll:
+# a restored one waits for the next decision
+DECISION_JUDGED = frozenset({"untrusted_inputs", "implausible_current"})
 
 SENSOR_CURRENT = "sensor_current"
 PUMP_REFUSED = "pump_refused"
@@ -113,3 +118,10 @@ def judge_watchdogs(statuses: Mapping[str, Any]) -> str | None:
     bad = [f"{dev}: {st.state} ({st.detail})" for dev, st in sorted(statuses.items())
            if getattr(st, "state", "armed") not in ("armed", "vendor_set")]
     return "module watchdog not armed: " + "; ".join(bad) if bad else None
+
+
+def unjudged_restored(restored: set[str] | frozenset[str], asserted: set[str]) -> set[str]:
+    """Of the alarms active at start (`restored`), those to clear after the first polls:
+    not raised again by any rule of this process (`asserted`), not latching (they wait for
+    an acknowledgement), not judged only at a decision (the next one judges them)."""
+    return set(restored) - set(asserted) - RESTORED_LATCHING - DECISION_JUDGED

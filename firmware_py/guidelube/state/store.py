@@ -239,6 +239,10 @@ class StateStore:
         self.machine = machine
         self.readonly = readonly
         self._kept = KeptWrites(self.path, start_problem)
+        # every code this process raised (newly or again while active): an alarm restored
+        # from before a restart that no rule of this process raised is a memory, not a
+        # judgement (the controller clears it after its first polls)
+        self.asserted: set[str] = set()
         # what the MQTT link's outbox connects to: the file, or the shared in-memory db
         self.shared_path: str = str(self.path)
         # end_cycle calls so far: the shadow summary is read again after each
@@ -563,6 +567,7 @@ class StateStore:
         """True when newly raised; an alarm already active with that code is left alone.
         A newly raised alarm is also one journal line at priority err (and its clearing one
         at info): the journal shows what the alarm output and MQTT show, once each."""
+        self.asserted.add(code)  # judged to hold by this process (see `asserted`)
         if code in self._active:
             return False
         self._active.add(code)  # active now, for the alarm output, even if kept for later
