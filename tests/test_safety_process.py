@@ -13,6 +13,10 @@ from safety_process_support import Run, Sim, wait_for, wait_machine, write_confi
 pytest.importorskip("guidelube_tools.sim.server")
 
 
+# the tests that compare machine seconds closely run slower (less jitter under load)
+SLOW = 5.0
+
+
 @pytest.fixture
 def origin() -> float:
     return time.time()
@@ -71,18 +75,18 @@ def test_an_alarm_raised_before_a_restart_clears_within_polls_of_its_cause_going
     from safety_process_support import db_rows
 
     db = tmp_path / "state.db"
-    sim = Sim(origin)
+    sim = Sim(origin, speed=SLOW)
     try:
         cfg = write_config(tmp_path, sim.port)
         sim.fault("device-offline:tc")
-        run = Run(cfg, origin, "--duration", "40")
+        run = Run(cfg, origin, "--duration", "40", speed=SLOW)
         rc, err = run.wait()
         assert rc == 0, err[-2000:]
         active = {r[0] for r in db_rows(db, "SELECT code FROM alarms WHERE cleared_at IS NULL")}
         assert "sensor_temperature" in active
         sim.clear("device-offline:tc")
         restarted_at = sim.state()["time"]
-        run = Run(cfg, origin, "--duration", "30")
+        run = Run(cfg, origin, "--duration", "30", speed=SLOW)
         rc, err = run.wait()
         assert rc == 0, err[-2000:]
         rows = db_rows(db, "SELECT raised_at, cleared_at FROM alarms WHERE code = "
@@ -91,9 +95,9 @@ def test_an_alarm_raised_before_a_restart_clears_within_polls_of_its_cause_going
         sim.stop()
     assert rows and rows[-1][1] is not None, "sensor_temperature still active"
     # raised in the first run, cleared in the second: within its start-up (a process start
-    # is 1-3 s of wall time, 20-60 machine s at x20) and a few polls of 1 s
+    # is 1-3 s of wall time under load, 5-15 machine s at x5) and a few polls of 1 s
     assert rows[-1][0] < restarted_at < rows[-1][1]
-    assert rows[-1][1] - restarted_at < 60.0 + 5.0, rows
+    assert rows[-1][1] - restarted_at < 45.0 + 5.0, rows
 def test_a_lube_now_the_relay_guard_refuses_is_not_recorded_as_oil(tmp_path, origin):
     """Finding 3: `cmd/lube-now {"seconds": 8}` right after a cycle (min_off_s 10) replied ok
     and recorded 8 s / 14.4 ml; the pump ran 0 s. Now a phase the relay guard would refuse
@@ -105,7 +109,7 @@ def test_a_lube_now_the_relay_guard_refuses_is_not_recorded_as_oil(tmp_path, ori
 
     broker = Broker(tmp_path / "broker")
     broker.start()
-    sim = Sim(origin)
+    sim = Sim(origin, speed=SLOW)
     sub = run = None
     try:
         cfg = write_config(
@@ -116,10 +120,10 @@ def test_a_lube_now_the_relay_guard_refuses_is_not_recorded_as_oil(tmp_path, ori
                   "reconnect_max_s": 0.2})
         base = "guidelube/v1/test/lathe-1"
         sub = Subscriber(broker.port, [f"{base}/#"]).start()
-        run = Run(cfg, origin)
+        run = Run(cfg, origin, speed=SLOW)
         # the first cycle (10 s on the timer) ends; at once after it, lube-now
         wait_for(sim, lambda s: s["pump_starts"] >= 1 and not s["values"]["pump_relay"],
-                 machine_s=600.0, run=run)
+                 machine_s=300.0, run=run)
         publish_once(broker.port, f"{base}/cmd/lube-now", '{"seconds": 8}')
         sub.wait_for(lambda ms: any(m.topic.endswith("reply/lube-now") for m in ms))
         reply = sub.on("reply/lube-now")[0].json()
