@@ -165,8 +165,10 @@ class CyclePersistence:
         """A state database that cannot be written (a full disk) never stops the loop: the
         store keeps the changes in memory and writes them when it works again (the oil of a
         cycle that pumped is recorded then); meanwhile `storage_error` is raised (it drives
-        the alarm output) and the cycles run on the maker's timer."""
+        the alarm output) and the cycles run on the maker's timer. So is a state file deleted
+        or replaced while running (what the run records reaches no file a restart reads)."""
         store = self.store
+        store.check_file()  # a file deleted or replaced under the store is storage failing
         if store.write_error is None and not store.pending_writes:
             return
         if store.flush():

@@ -8,6 +8,7 @@ unless the process dies before the flush (docs/controller.md, "Durable state").
 from __future__ import annotations
 
 import logging
+import os
 import sqlite3
 from collections.abc import Callable
 from pathlib import Path
@@ -27,12 +28,48 @@ class KeptWrites:
         self.start_problem = start_problem
         self.pending: list[tuple[str, Callable[[], Any]]] = []
         self.error: str | None = None  # why writes are being kept, while they are
+        # (st_dev, st_ino) of the file the store opened, and why the path stopped being it
+        # (deleted or replaced while running: SQLite goes on writing to the old file, which
+        # no restart will read); sticky for the run
+        self.file_id: tuple[int, int] | None = None
+        self.detached: str | None = None
 
     @property
     def write_error(self) -> str | None:
         """Why changes are not reaching the state file: a write failing now, or (for the
         whole run) the reason the file could not be used at start."""
-        return self.error if self.error is not None else self.start_problem
+        if self.error is not None:
+            return self.error
+        return self.start_problem if self.start_problem is not None else self.detached
+
+    def opened(self) -> None:
+        """Note which file the store opened (check_file compares the path with it)."""
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return
+        self.file_id = (st.st_dev, st.st_ino)
+
+    def check_file(self) -> str | None:
+        """Why the file at `path` is no longer the one the store writes (deleted, or
+        replaced by another file), or None while it is. Sticky: once the path has left the
+        open file, what this run records reaches no file a restart reads."""
+        if self.detached is not None or self.file_id is None or self.start_problem:
+            return self.detached
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            self.detached = (f"{self.path} was deleted while running: changes since reach "
+                             "no file a restart reads")
+        except OSError as exc:
+            self.detached = f"{self.path} cannot be checked ({exc})"
+        else:
+            if (st.st_dev, st.st_ino) != self.file_id:
+                self.detached = (f"{self.path} was replaced by another file while running: "
+                                 "changes since reach no file a restart reads")
+        if self.detached is not None:
+            log.error("%s", self.detached)
+        return self.detached
 
     def write(self, what: str, run: Callable[[], Any]) -> tuple[bool, Any]:
         """(True, result) when written now; (False, None) when kept for flush(): storage
@@ -73,7 +110,7 @@ class KeptWrites:
     def flush(self) -> bool:
         """Write what was kept while storage failed, in order. True when nothing is left
         and the state reaches its file (an in-memory store never does)."""
-        if self.start_problem is not None:
+        if self.start_problem is not None or self.detached is not None:
             return False
         while self.pending:
             what, run = self.pending[0]

@@ -263,6 +263,7 @@ class StateStore:
                 self._migrate(reservoir_ml)
                 if start_problem is None:
                     _check_integrity(self.conn)
+                    self._kept.opened()
             # active alarm codes, so that the loop's per-tick "clear if raised" costs no I/O
             self._active = {
                 str(r[0]) for r in self.conn.execute(
@@ -327,6 +328,11 @@ class StateStore:
     @property
     def pending_writes(self) -> int:
         return len(self._kept.pending)
+
+    def check_file(self) -> str | None:
+        """Why the state file's path no longer leads to the open file (deleted or replaced
+        while running), or None (KeptWrites.check_file); write_error says it from then on."""
+        return self._kept.check_file()
 
     def flush(self) -> bool:
         """Write what was kept while storage failed, in order (KeptWrites.flush)."""
