@@ -86,7 +86,8 @@ def rig(tmp_path):
 
 def test_auto_margin_raises_level_2_to_3_and_the_record_and_event_say_so(rig, tmp_path):
     # level 2 of the source: F_dry 526.2 N, within p90 = 6 N of the 530 N boundary
-    r = rig(_friction_with(tmp_path), control={"friction_margin": "auto"})
+    r = rig(_friction_with(tmp_path), control={"friction_margin": "auto",
+                                               "friction_margin_quantile": "p90"})
     r.job(2)
     r.run_for(3 * 340)
     last = r.completed()[-1]

@@ -26,9 +26,10 @@ def test_convert_to_fis_warns_about_a_non_integral_bell_slope(tmp_path: Path, ca
 
 
 def test_convert_of_integral_bells_or_to_json_says_nothing(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
-    # the linear default: one bell per input with b = 2
-    assert main(["fis", "convert", str(MODELS / "friction_default.json"), str(tmp_path / "d.fis")]) == 0
+    # the linear current default: one bell per input with b = 2 (the friction default's
+    # power law has log inputs, which .fis cannot hold: tests/test_fis_transform.py)
+    assert main(["fis", "convert", str(MODELS / "current_default.json"), str(tmp_path / "d.fis")]) == 0
     assert capsys.readouterr().err == ""
     assert main(["fis", "convert", str(tmp_path / "d.fis"), str(tmp_path / "d.json"),
-                 "--role", "friction"]) == 0
+                 "--role", "current"]) == 0
     assert capsys.readouterr().err == ""

@@ -25,8 +25,9 @@ MODELS_DIR = Path(__file__).resolve().parents[1] / "firmware_py" / "guidelube" /
 def _octave_can_read(path: Path) -> bool:
     # Octave's toolkit (0.4.6) accepts only an integral slope b in gbellmf; MATLAB does not
     # ask that, and trained models have b = 1.996... So trained bell models cannot go there.
+    # An input transform (ln x, the friction default's power law) has no .fis form at all.
     model = load_fis(path)
-    return all(
+    return all(inp.transform is None for inp in model.inputs) and all(
         mf.type != "gbellmf" or float(mf.params[1]).is_integer()
         for inp in model.inputs
         for mf in inp.mfs

@@ -66,8 +66,17 @@ def test_auto_margin_without_a_resolved_value_is_refused():
         decide(528.0, 2.0, 2.0, ControlConfig(friction_margin="auto"))
 
 
-def test_auto_margin_is_the_models_residual_quantile():
+def test_auto_margin_is_the_models_safe_margin_by_default_else_p95():
     control = ControlConfig(friction_margin="auto")
+    margin, why = resolve_friction_margin(control, {**QUANTILES, "safe": 9.5})
+    assert margin == 9.5 and why.startswith("auto: the model's safe margin (at most 1 in 20")
+    margin, why = resolve_friction_margin(control, QUANTILES)  # a file without one
+    assert margin == 14.0 and why == ("auto: p95 of the model's held-out residuals (the file "
+                                      "has no safe margin)")
+
+
+def test_auto_margin_is_the_models_residual_quantile():
+    control = ControlConfig(friction_margin="auto", friction_margin_quantile="p90")
     assert resolve_friction_margin(control, QUANTILES) == (11.0, "auto: p90 of the model's "
                                                            "held-out residuals")
     control = ControlConfig(friction_margin="auto", friction_margin_quantile="max")
@@ -128,7 +137,8 @@ def test_decide_cli_auto_margin_reads_the_friction_model(tmp_path: Path):
     res = guidelube(*args, "--friction-model", str(model), "--json")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
-    assert (out["level"], out["friction_margin_n"], out["margin_raised"]) == (3, 11.0, True)
+    # the default quantile is "safe"; this file has no safe margin: p95 of its residuals
+    assert (out["level"], out["friction_margin_n"], out["margin_raised"]) == (3, 14.0, True)
     res = guidelube("decide", "--friction", "520", "--current", "2", "--dry-current", "2",
                     "--margin", "0", "--json")
     assert json.loads(res.stdout)["level"] == 2

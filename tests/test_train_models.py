@@ -103,9 +103,9 @@ def test_default_selection_picks_a_setup_that_generalises_better_than_the_source
     out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                     target="FKZ_N", folds=4, cv_epochs=3, epochs=5))
     ranking = out.scores
-    # 32 set-ups: 30 fuzzy (the --epochs given fixes their iterations; none with more
-    # consequents than the 48 rows), 2 baselines
-    assert len(ranking) == 32 and out.metrics["setups_searched"] == len(ranking)
+    # 43 set-ups: 30 fuzzy, 9 fuzzy on log inputs (the --epochs given fixes their
+    # iterations; none with more consequents than the 48 rows), 4 baselines
+    assert len(ranking) == 43 and out.metrics["setups_searched"] == len(ranking)
     assert [s.rmse for s in ranking] == sorted(s.rmse for s in ranking)
     chosen = ranking[0]
     # the source's grid, scored on the same folds, loses

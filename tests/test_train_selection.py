@@ -245,9 +245,10 @@ def test_default_training_never_ships_worse_than_the_best_baseline_and_fills_the
     out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                     target="FKZ_N"))
     baselines = [s for s in out.scores if s.candidate.is_baseline]
-    assert {s.candidate.init for s in baselines} == {"linear", "quadratic"}
-    assert out.cv is not None and out.cv.grouped is not None
-    assert out.cv.grouped.rmse <= min(s.grouped.rmse for s in baselines if s.grouped)
+    assert {s.candidate.init for s in baselines} == {"linear", "quadratic", "power", "power_pairs"}
+    assert out.cv is not None and out.cv.grouped is not None and out.cv.extrapolation is not None
+    assert out.cv.rmse <= min(s.rmse for s in baselines)
+    assert out.cv.extrapolation.rmse <= min(s.extrapolation.rmse for s in baselines)
     assert [s.rmse for s in out.scores] == sorted(s.rmse for s in out.scores)
     # no set-up with more consequents than rows is searched (the source's [4 3 4] first
     # order has 192 for 48): asked for, it loses between the grid points on the same folds
@@ -258,7 +259,8 @@ def test_default_training_never_ships_worse_than_the_best_baseline_and_fills_the
                              mf_counts=(4, 3, 4)), friction_data(), 8, 10, 0)
     assert source and all(out.cv.rmse < s.rmse for s in source)
     m = out.metrics
-    assert m["selected_by"] == "grouped-cv" and m["grouped_cv_folds"] == 17
+    assert m["selected_by"] == "grouped-cv + extrapolation-cv" and m["grouped_cv_folds"] == 17
+    assert m["extrapolation_cv_folds"] == 18 and m["extrapolation_cv_rows"] == 124
     v = out.fis.validation
     assert v is not None and v.method == "grouped-cv" and v.folds == 17 and v.rows == 96
     assert v.rmse == pytest.approx(m["grouped_cv_rmse"])
@@ -406,15 +408,15 @@ def test_a_search_the_user_narrowed_is_not_raced() -> None:
 def test_default_training_reports_the_raced_setups() -> None:
     out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                     target="FKZ_N"))
-    assert out.metrics["setups"] == 32 and out.metrics["setups_raced"] > 0
-    assert out.metrics["setups_searched"] == len(out.scores) < 152
-    assert any(f"{out.metrics['setups_raced']} of the 30 fuzzy set-ups stopped" in n for n in out.notes)
-    assert "among 32 set-ups" in (out.fis.description or "")
+    assert out.metrics["setups"] == 43 and out.metrics["setups_raced"] > 0
+    assert out.metrics["setups_searched"] == len(out.scores) < 199
+    assert any(f"{out.metrics['setups_raced']} of the 39 fuzzy set-ups stopped" in n for n in out.notes)
+    assert "among 43 set-ups" in (out.fis.description or "")
     assert out.fis.provenance.options["racing"] is True
     # --no-racing: every set-up at every count, the same choice, and the file says so
     full = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                      target="FKZ_N", racing=False))
-    assert full.metrics["setups_searched"] == 152 and full.metrics["setups_raced"] == 0
+    assert full.metrics["setups_searched"] == 199 and full.metrics["setups_raced"] == 0
     assert not any("racing" in n for n in full.notes)
     assert full.fis.provenance.options["racing"] is False
     assert full.metrics["setup"] == out.metrics["setup"]

@@ -43,8 +43,11 @@ class ControlConfig(Section):
     boundary gets the level of F_dry + margin (more oil). "auto" takes it from the
     friction model's held-out residuals (its `validation`, quantile friction_margin_quantile);
     a model without them gets no margin, and the decision says so."""
-    friction_margin_quantile: Literal["p50", "p90", "p95", "max"] = "p90"
-    """Which quantile of the model's absolute held-out residuals "auto" uses."""
+    friction_margin_quantile: Literal["safe", "p50", "p90", "p95", "max"] = "safe"
+    """Which margin "auto" takes from the model's validation: "safe" (the default) the
+    margin the trainer chose so that at most 1 in 20 held-out under-predictions exceed it
+    (interior and extrapolation folds; its `validation.safe_margin`, p95 for a file
+    without one), or a quantile of the absolute held-out residuals."""
 
     @field_validator("friction_margin", mode="before")
     @classmethod

@@ -79,9 +79,15 @@ class Predictor:
 
     @property
     def residual_quantiles(self) -> dict[str, float] | None:
-        """The model's held-out residual quantiles (its file's validation), or None."""
+        """The model's held-out residual quantiles (its file's validation), and under
+        "safe" its safe margin when the file carries one; None without validation."""
         v = self.model.validation
-        return dict(v.residual_quantiles.model_dump()) if v is not None else None
+        if v is None:
+            return None
+        out = dict(v.residual_quantiles.model_dump())
+        if v.safe_margin is not None:
+            out["safe"] = float(v.safe_margin.margin_n)
+        return out
 
     def predict(self, conditions: dict[str, float | None], margin: float) -> Prediction:
         problems: list[str] = []

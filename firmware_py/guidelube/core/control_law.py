@@ -122,6 +122,13 @@ def resolve_friction_margin(
     q = control.friction_margin_quantile
     if residual_quantiles is None:
         return 0.0, "auto: the friction model carries no validation residuals: no margin"
+    if q == "safe":
+        if "safe" in residual_quantiles:
+            return float(residual_quantiles["safe"]), (
+                "auto: the model's safe margin (at most 1 in 20 held-out under-predictions "
+                "exceed it)")
+        return float(residual_quantiles["p95"]), (
+            "auto: p95 of the model's held-out residuals (the file has no safe margin)")
     return float(residual_quantiles[q]), f"auto: {q} of the model's held-out residuals"
 
 

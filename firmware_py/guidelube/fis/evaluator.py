@@ -11,7 +11,8 @@ numbers:
 
 Inputs outside an input's range are clamped to it, in the membership functions AND in
 the linear consequents (the model is evaluated at the nearest point it was trained on),
-and the result is flagged as extrapolated. A sample at which every rule fires zero has
+and the result is flagged as extrapolated. An input with a transform ("log") is clamped
+in its own units first and then transformed: the MFs and consequents see ln(x). A sample at which every rule fires zero has
 no defined output: that is a FisEvaluationError, never a division by zero or a NaN.
 """
 
@@ -100,6 +101,8 @@ class Evaluator:
         self.input_names: tuple[str, ...] = tuple(model.input_names)
         self.n_inputs = len(model.inputs)
         self._ranges = tuple((float(i.range[0]), float(i.range[1])) for i in model.inputs)
+        # inputs the model sees as ln(x) (after clamping, which keeps x > 0)
+        self._log_inputs = tuple(k for k, i in enumerate(model.inputs) if i.transform == "log")
         self._mfs = tuple(
             tuple((mf.type, tuple(float(p) for p in mf.params)) for mf in inp.mfs)
             for inp in model.inputs
@@ -214,6 +217,16 @@ class Evaluator:
             if not lo <= x <= hi:
                 clamped[self.input_names[i]] = x
                 xs[i] = lo if x < lo else hi
+        if self._log_inputs:
+            shown = list(xs)  # a message names the (clamped) values in the input's units
+            for i in self._log_inputs:
+                xs[i] = math.log(xs[i])
+            return self._evaluate_model_coordinates(xs, clamped, shown)
+        return self._evaluate_model_coordinates(xs, clamped, xs)
+
+    def _evaluate_model_coordinates(self, xs: list[float], clamped: dict[str, float],
+                                    shown: list[float]) -> FisResult:
+        """The clamped (and transformed) sample through the rules."""
         if self._single_rule is not None:
             # one rule (a linear regression as a FIS): the weighted average is the rule's
             # own consequent wherever it fires; only its firing strength is left to compute
@@ -221,7 +234,7 @@ class Evaluator:
             for x, mu_of in zip(xs, self._mu_vectors):  # noqa: B905 (same length)
                 total *= mu_of(x)[0]
             if not total > 0.0:
-                raise FisEvaluationError(self._no_rule_message(xs))
+                raise FisEvaluationError(self._no_rule_message(shown))
             coef = self._single_rule
             value = coef[-1] + sum(map(operator.mul, xs, coef[:-1])) if self._order == 1 else coef[0]
             return FisResult(value, bool(clamped), clamped, total)
@@ -242,7 +255,7 @@ class Evaluator:
             firing = self._fire_all(flat)
             total = sum(firing)
         if not total > 0.0:
-            raise FisEvaluationError(self._no_rule_message(xs))
+            raise FisEvaluationError(self._no_rule_message(shown))
         # sum_r w_r (p_r . x + r_r) = (sum_r w_r p_r) . x + sum_r w_r r_r: n+1 C-level dots
         mul = operator.mul
         num = sum(map(mul, firing, self._constant_column))
@@ -294,11 +307,22 @@ class Evaluator:
             "is_or": np.array(is_or, dtype=bool),
         }
 
+    def model_coordinates(self, X: FloatArray) -> FloatArray:
+        """Clamped samples in the coordinates the MFs and consequents use (ln x for an
+        input with transform "log"); X itself when no input has a transform."""
+        if not self._log_inputs:
+            return X
+        out = np.array(X, dtype=np.float64, copy=True)
+        idx = list(self._log_inputs)
+        out[:, idx] = np.log(out[:, idx])
+        return out
+
     def memberships(self, X: FloatArray) -> list[FloatArray]:
         """Per input, the (N, n_mfs) membership matrix of the (already clamped) samples."""
         out = []
+        U = self.model_coordinates(X)
         for i, mfs in enumerate(self._mfs):
-            col = X[:, i]
+            col = U[:, i]
             out.append(np.stack([ARRAY_FUNCTIONS[t](col, *p) for t, p in mfs], axis=1))
         return out
 
@@ -342,7 +366,8 @@ class Evaluator:
         """(N, R) each rule's consequent value at the (clamped) samples."""
         c = self._batch["consequents"]
         if self._order == 1:
-            return np.asarray(X @ c[:, :-1].T + c[:, -1], dtype=np.float64)
+            U = self.model_coordinates(X)
+            return np.asarray(U @ c[:, :-1].T + c[:, -1], dtype=np.float64)
         return np.broadcast_to(c[:, 0], (X.shape[0], self.n_rules)).astype(np.float64)
 
     def chunk_rows(self) -> int:

@@ -466,7 +466,16 @@ def _grid_if_genfis1(
 
 def dump_matlab_fis(model: FisModel) -> str:
     """The model as MATLAB .fis text (Sugeno). Units, role, axis and provenance are not
-    part of the .fis format and are not written."""
+    part of the .fis format and are not written. An input transform (ln x) has no place
+    in a .fis file: written without it the file would evaluate another function, so such
+    a model is refused."""
+    for i, inp in enumerate(model.inputs):
+        if inp.transform is not None:
+            raise FisFileError(
+                f"{model.name}: inputs[{i}] {inp.name!r} has transform {inp.transform!r}, "
+                "which a MATLAB .fis file cannot hold (MATLAB would evaluate it on x, not "
+                "ln x): keep this model as JSON"
+            )
     n_in = len(model.inputs)
     kind = "linear" if model.order == 1 else "constant"
     # Output MFs and the rule lines that point at them.

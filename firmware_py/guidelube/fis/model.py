@@ -15,6 +15,10 @@ Conventions, fixed here once:
   (membership 1 - mu).
 - A first-order consequent is `[p_1, ..., p_n, r]`: y = sum(p_i * x_i) + r (MATLAB's
   'linear' output MF order); a zero-order consequent is `[r]` (MATLAB's 'constant').
+- An input with `"transform": "log"` is seen by the model as u = ln(x): the value is
+  clamped to the input's `range` (engineering units, so range, training domain and the
+  extrapolation flag keep their meaning), then its MFs and its consequent coefficient act
+  on u. Such a range must lie above 0. No transform (the field absent) is u = x.
 """
 
 from __future__ import annotations
@@ -168,13 +172,30 @@ def _peak(mf_type: str, params: Sequence[float], points: Sequence[float],
     return peak
 
 
+# What an input's `transform` may be: ln(x) (a power-law or Kienzle-form model is linear
+# in the logs of its inputs). Absent: the input is used as it is.
+InputTransform = Literal["log"]
+
+
 class InputVariable(_Strict):
-    """One model input: its name (with unit suffix), unit, trained range and MFs."""
+    """One model input: its name (with unit suffix), unit, trained range (engineering
+    units), MFs, and the transform the MFs and consequents see (None: x itself)."""
 
     name: str = Field(min_length=1, max_length=MAX_NAME_CHARS, pattern=NAME_PATTERN)
     unit: ShortText = ""
     range: tuple[Param, Param]
     mfs: list[MembershipFunction] = Field(min_length=1, max_length=MAX_MFS_PER_INPUT)
+    transform: InputTransform | None = Field(
+        None, description='"log": the MFs and consequents act on ln(x); the range stays in x'
+    )
+
+    @property
+    def model_range(self) -> tuple[float, float]:
+        """The range in the coordinate the MFs and consequents use (ln x for "log")."""
+        lo, hi = self.range
+        if self.transform == "log":
+            return math.log(lo), math.log(hi)
+        return lo, hi
 
     @field_validator("range")
     @classmethod
@@ -188,7 +209,11 @@ class InputVariable(_Strict):
         # A MF that is zero over the whole range can never fire: the file is broken
         # (often a MF in the wrong unit). Checked on a fine grid plus the MF's own
         # landmarks, so a narrow triangle between grid points is not missed.
-        lo, hi = self.range
+        if self.transform == "log" and not self.range[0] > 0:
+            raise ValueError(
+                f"transform: log needs a range above 0, got [{self.range[0]:g}, {self.range[1]:g}]"
+            )
+        lo, hi = self.model_range
         dup = _first_duplicate([mf.name for mf in self.mfs])
         if dup is not None:
             raise ValueError(f"mfs[{dup}].name: duplicate MF name {self.mfs[dup].name!r}")
@@ -197,9 +222,10 @@ class InputVariable(_Strict):
             points = grid + [p for p in mf.params if lo <= p <= hi]
             peak = _peak(mf.type, mf.params, points, LIVE_MEMBERSHIP)
             if peak < LIVE_MEMBERSHIP:
+                where = f"[{lo:g}, {hi:g}]" + (" (ln of the range)" if self.transform else "")
                 raise ValueError(
                     f"mfs[{j}]: {mf.type} {mf.name!r} is zero everywhere on the range "
-                    f"[{lo:g}, {hi:g}] (peak membership {peak:.3g})"
+                    f"{where} (peak membership {peak:.3g})"
                 )
         return self
 
@@ -323,9 +349,60 @@ class ResidualQuantiles(_Strict):
         return self
 
 
+class ExtrapolationEstimate(_Strict):
+    """Held-out error where the lowest or highest level of an input (or of two at once)
+    was left out of training: how the model's shape carries past its data."""
+
+    method: Literal["extrapolation-cv"]
+    folds: int = Field(ge=1, le=100_000)
+    rows: int = Field(ge=1, le=1_000_000_000)
+    mape_pct: float = Field(ge=0.0)
+    max_ape_pct: float = Field(ge=0.0)
+    rmse: float = Field(ge=0.0)
+    residual_quantiles: ResidualQuantiles
+
+
+class SafeMargin(_Strict):
+    """The friction margin (output units) that at most `too_low_target` of the held-out
+    under-predictions exceed (interior and extrapolation folds pooled: too-low levels at
+    or below that share wherever the level boundaries fall), the too-low share at the
+    held-out conditions with the levels `levels_n`, and its cost in base PRI against no
+    margin and against the maker's timer. `friction_margin = "auto"` with
+    `friction_margin_quantile = "safe"` (the default) reads `margin_n`."""
+
+    margin_n: float = Field(ge=0.0, le=MAX_PARAM_ABS)
+    too_low_target: float = Field(gt=0.0, le=1.0)
+    under_margin_rate: float = Field(ge=0.0, le=1.0)
+    too_low_rate: float = Field(ge=0.0, le=1.0)
+    too_low_rate_unmargined: float = Field(ge=0.0, le=1.0)
+    rows: int = Field(ge=1, le=1_000_000_000)
+    levels_n: list[Param] = Field(min_length=1, max_length=64)
+    oil_vs_no_margin_pct: float = Field(ge=0.0, le=1e6)
+    saving_vs_ordinary_pct: float = Field(ge=-1e6, le=100.0)
+    saving_vs_ordinary_unmargined_pct: float = Field(ge=-1e6, le=100.0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SafeMargin:
+        levels = self.levels_n
+        if any(hi <= lo for lo, hi in zip(levels, levels[1:], strict=False)):
+            raise ValueError(f"levels_n: must be strictly increasing, got {self.levels_n}")
+        if self.under_margin_rate > self.too_low_target:
+            raise ValueError(
+                f"under_margin_rate {self.under_margin_rate:g} is above too_low_target "
+                f"{self.too_low_target:g} (the margin does not do what it says)"
+            )
+        if self.too_low_rate > self.too_low_rate_unmargined:
+            raise ValueError(
+                f"too_low_rate {self.too_low_rate:g} is above too_low_rate_unmargined "
+                f"{self.too_low_rate_unmargined:g} (a margin only raises levels)"
+            )
+        return self
+
+
 class Validation(_Strict):
     """The model's held-out error estimate (grouped cross-validation: whole interior levels
-    of the inputs held out, so it estimates the error between training conditions)."""
+    of the inputs held out, so it estimates the error between training conditions), its
+    extrapolation estimate, and for a friction model the safe margin."""
 
     method: Literal["grouped-cv"]
     folds: int = Field(ge=2, le=100_000)
@@ -334,6 +411,8 @@ class Validation(_Strict):
     max_ape_pct: float = Field(ge=0.0)
     rmse: float = Field(ge=0.0)
     residual_quantiles: ResidualQuantiles
+    extrapolation: ExtrapolationEstimate | None = None
+    safe_margin: SafeMargin | None = None
 
 
 class TrainingDomain(_Strict):

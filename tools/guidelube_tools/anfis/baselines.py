@@ -14,8 +14,16 @@
   The evaluator clamps inputs to the declared ranges, so outside them the file gives the
   value at the nearest edge (flagged extrapolated), not the polynomial's continuation.
 
-Both are fitted by least squares on the normalised inputs (centred target, the same tiny
-relative ridge as the faithful set-up) and are never premise-tuned.
+- The power laws (the Kienzle form of cutting-force models) are the same two shapes on
+  the logs of the inputs: `power` is linear in ln S, ln DOC, ln f (a one-rule model whose
+  inputs carry `"transform": "log"` in the file, which the edge evaluator applies),
+  `power_pairs` adds the products ln x_i ln x_j (i < j, no squares: the interactions),
+  held like the quadratic by a [2 2 2] grid over the logs.
+
+All are fitted by least squares on the normalised inputs (centred target, the same tiny
+relative ridge as the faithful set-up) and are never premise-tuned. `continuation` gives a
+baseline's own closed form anywhere, which is what the extrapolation folds score: the
+grid forms hold the polynomial exactly only inside the range (their triangles end there).
 """
 
 from __future__ import annotations
@@ -44,10 +52,15 @@ def _pairs(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i, n)]
 
 
-def quadratic_features(z: FloatArray) -> FloatArray:
+def _cross_pairs(n: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(n) for j in range(i + 1, n)]
+
+
+def quadratic_features(z: FloatArray, squares: bool = True) -> FloatArray:
     n = z.shape[1]
+    pairs = _pairs(n) if squares else _cross_pairs(n)
     cols = [np.ones(z.shape[0]), *(z[:, i] for i in range(n)),
-            *(z[:, i] * z[:, j] for i, j in _pairs(n))]
+            *(z[:, i] * z[:, j] for i, j in pairs)]
     return np.column_stack(cols)
 
 
@@ -62,17 +75,18 @@ def fit_linear(x: FloatArray, y: FloatArray, ridge: float = BASELINE_RIDGE) -> A
     return model
 
 
-def fit_quadratic(x: FloatArray, y: FloatArray, ridge: float = BASELINE_RIDGE) -> Anfis:
+def fit_quadratic(x: FloatArray, y: FloatArray, ridge: float = BASELINE_RIDGE,
+                  squares: bool = True) -> Anfis:
     lo, span = training_range(x)
     z = (x - lo) / span
     n = x.shape[1]
-    coef = _lstsq(quadratic_features(z), y, ridge)
+    coef = _lstsq(quadratic_features(z, squares), y, ridge)
     c0, b, a = coef[0], coef[1:1 + n], coef[1 + n:]
     rules = grid_rules([2] * n)
     cons = np.zeros((rules.shape[0], n + 1))
     cons[:, :n] = b[None, :]
     cons[:, n] = c0
-    for (i, j), a_ij in zip(_pairs(n), a, strict=True):
+    for (i, j), a_ij in zip(_pairs(n) if squares else _cross_pairs(n), a, strict=True):
         cons[rules[:, i] == 1, j] += a_ij
     tri = np.array([[-1.0, 0.0, 1.0], [0.0, 1.0, 2.0]])  # low, high in normalised units
     model = Anfis(mf_type="trimf", premise=[tri.copy() for _ in range(n)], rules=rules,
@@ -81,14 +95,50 @@ def fit_quadratic(x: FloatArray, y: FloatArray, ridge: float = BASELINE_RIDGE) -
     return model
 
 
-BASELINES = {"linear": fit_linear, "quadratic": fit_quadratic}
+def fit_power(x: FloatArray, y: FloatArray, ridge: float = BASELINE_RIDGE) -> Anfis:
+    """y linear in ln x (the model's inputs are marked log: predict takes raw x)."""
+    model = fit_linear(np.log(x), y, ridge)
+    model.log_inputs = True
+    return model
 
 
-def quadratic_value(x: FloatArray, y: FloatArray, at: FloatArray) -> FloatArray:
-    """The plain polynomial fit evaluated at `at` (for the tests' check of the FIS form)."""
+def fit_power_pairs(x: FloatArray, y: FloatArray, ridge: float = BASELINE_RIDGE) -> Anfis:
+    """y linear in ln x_i and ln x_i ln x_j (i < j)."""
+    model = fit_quadratic(np.log(x), y, ridge, squares=False)
+    model.log_inputs = True
+    return model
+
+
+BASELINES = {"linear": fit_linear, "quadratic": fit_quadratic, "power": fit_power,
+             "power_pairs": fit_power_pairs}
+# the baselines on the logs of the inputs: offered only when every input is above 0
+LOG_BASELINES = frozenset({"power", "power_pairs"})
+BASELINE_LABELS = {"linear": "linear regression", "quadratic": "quadratic regression",
+                   "power": "power law (linear in the logs)",
+                   "power_pairs": "power law with interactions (logs and their products)"}
+
+
+def quadratic_value(x: FloatArray, y: FloatArray, at: FloatArray,
+                    squares: bool = True) -> FloatArray:
+    """The plain polynomial fit evaluated at `at` (its continuation outside the range;
+    the tests' check of the FIS form)."""
     lo, span = training_range(x)
-    coef = _lstsq(quadratic_features((x - lo) / span), y, BASELINE_RIDGE)
-    return quadratic_features((at - lo) / span) @ coef
+    coef = _lstsq(quadratic_features((x - lo) / span, squares), y, BASELINE_RIDGE)
+    return quadratic_features((at - lo) / span, squares) @ coef
 
 
-__all__ = ["BASELINES", "fit_linear", "fit_quadratic", "quadratic_value"]
+def continuation(name: str, x: FloatArray, y: FloatArray, at: FloatArray) -> FloatArray:
+    """Baseline `name` fitted on x, y, evaluated by its own closed form at `at` (inside
+    the range the same values as its FIS form; outside it, the polynomial's continuation,
+    which the grid form's triangles do not give)."""
+    if name in ("linear", "power"):
+        return BASELINES[name](x, y).predict(at)  # one rule: exact everywhere
+    if name == "quadratic":
+        return quadratic_value(x, y, at)
+    if name == "power_pairs":
+        return quadratic_value(np.log(x), y, np.log(at), squares=False)
+    raise ValueError(f"no baseline {name!r}")
+
+
+__all__ = ["BASELINES", "BASELINE_LABELS", "LOG_BASELINES", "continuation", "fit_linear",
+           "fit_power", "fit_power_pairs", "fit_quadratic", "quadratic_value"]

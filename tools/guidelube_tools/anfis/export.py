@@ -3,8 +3,11 @@
 The trainer's normalised coordinates are converted back to engineering units exactly:
 for z = (x - lo) / span, a bell's a and c become a * span and lo + c * span (b has no
 unit), a Gaussian's sigma and c likewise, and a linear consequent p . z + q becomes
-(p / span) . x + (q - sum(p * lo / span)). The file is built through guidelube.fis's own
-model, so whatever the trainer writes the controller can read.
+(p / span) . x + (q - sum(p * lo / span)). A model trained on ln x (`log_inputs`) is
+converted the same way in ln units, and its inputs are written with `"transform": "log"`
+and their range in engineering units (the evaluator clamps x, then takes ln). The file is
+built through guidelube.fis's own model, so whatever the trainer writes the controller can
+read.
 """
 
 from __future__ import annotations
@@ -88,19 +91,32 @@ def to_fis_model(
     axis: str = "z",
     validation: dict[str, Any] | None = None,
     training_domain: dict[str, Any] | None = None,
+    input_ranges: list[tuple[float, float]] | None = None,
 ) -> FisModel:
+    """The file model of a trained network. `input_ranges`: each input's range in
+    engineering units as the data gave it (a log-input model's lo and span are ln units,
+    and exp(ln 250) need not be 250.0 again)."""
     inputs = []
     for i, in_name in enumerate(input_names):
         lo, span = float(model.lo[i]), float(model.span[i])
         params = raw_mf_params(model.mf_type, model.premise[i], lo, span)
         labels = mf_labels(len(params))
-        inputs.append({
+        if input_ranges is not None:
+            rng = [float(input_ranges[i][0]), float(input_ranges[i][1])]
+        elif model.log_inputs:
+            rng = [float(np.exp(lo)), float(np.exp(lo + span))]
+        else:
+            rng = [lo, lo + span]
+        entry: dict[str, Any] = {
             "name": in_name,
             "unit": unit_of(in_name),
-            "range": [lo, lo + span],
+            "range": rng,
             "mfs": [{"name": lab, "type": model.mf_type, "params": prm}
                     for lab, prm in zip(labels, params, strict=True)],
-        })
+        }
+        if model.log_inputs:
+            entry["transform"] = "log"
+        inputs.append(entry)
     consequents = raw_consequents(model)
     rules: GridRules | list[Rule] | dict[str, Any] | list[dict[str, Any]]
     if is_full_grid(model):

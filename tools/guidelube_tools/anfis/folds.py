@@ -7,8 +7,14 @@ grid, not between its points, where a plant's conditions fall. A grouped fold re
 whole interior level of one input (speed 500 rpm, say) from training and predicts it;
 deeper folds remove interior levels of several inputs at once and predict the rows where
 all of them meet, which is the case of the source's 18 validation experiments (speed, depth
-of cut and feed all between training levels at once). Extreme levels are never held out:
-that would measure extrapolation, which the controller flags rather than trusts.
+of cut and feed all between training levels at once).
+
+Extrapolation folds, kept apart: the lowest and the highest level of each input, and each
+pair of extreme levels of two inputs (a corner of the grid), held out and predicted from
+the rest. They measure how a model's shape carries past its data: a plant also cuts
+outside the grid, and a campaign that ran hotter than the training shifts what every
+model is asked to predict, which no interior hold-out sees. An input needs 3 levels (or
+bins) for its extremes to be held out: 2 would leave one level to fit a trend on.
 
 An input with more than MAX_LEVELS distinct values is not a grid: its values are grouped
 into CONTINUOUS_BINS equal-count bins and the interior bins are held out instead.
@@ -100,6 +106,11 @@ def grouped_folds(x: FloatArray, names: list[str], seed: int = 0,
                                        for i, g in zip(subset, levels, strict=True))
                     folds.append(Fold(train=train, test=test, label=label, depth=depth))
         by_depth.append(folds)
+    return _thinned(by_depth, seed, max_folds)
+
+
+def _thinned(by_depth: list[list[Fold]], seed: int, max_folds: int) -> list[Fold]:
+    """The single-input folds, then the deeper ones, sampled (seeded) beyond max_folds."""
     out = list(by_depth[0]) if by_depth else []
     deeper = [f for d in by_depth[1:] for f in d]
     room = max(0, max_folds - len(out))
@@ -107,3 +118,38 @@ def grouped_folds(x: FloatArray, names: list[str], seed: int = 0,
         pick = np.sort(np.random.default_rng(seed).choice(len(deeper), room, replace=False))
         deeper = [deeper[k] for k in pick]
     return out + deeper
+
+
+# extrapolation folds hold out one input's extreme or a pair's corner, not deeper
+EXTRAPOLATION_DEPTH = 2
+
+
+def extrapolation_folds(x: FloatArray, names: list[str], seed: int = 0,
+                        max_folds: int = MAX_GROUPED_FOLDS) -> list[Fold]:
+    """The lowest and the highest level (or bin) of each input with at least 3, and every
+    pair of such extremes of two inputs: train on the rows that share none of the
+    held-out levels, predict the rows that have all of them. Empty when no input has 3."""
+    groups = []
+    for i in range(x.shape[1]):
+        ids, labels = level_groups(x[:, i])
+        present = [g for g in range(len(labels)) if np.any(ids == g)]
+        extremes = [present[0], present[-1]] if len(present) >= 3 else []
+        groups.append((ids, labels, extremes))
+    usable = [i for i, g in enumerate(groups) if g[2]]
+    by_depth: list[list[Fold]] = []
+    for depth in range(1, min(EXTRAPOLATION_DEPTH, len(usable)) + 1):
+        folds: list[Fold] = []
+        for subset in itertools.combinations(usable, depth):
+            for levels in itertools.product(*(groups[i][2] for i in subset)):
+                test = np.ones(x.shape[0], dtype=bool)
+                train = np.ones(x.shape[0], dtype=bool)
+                for i, g in zip(subset, levels, strict=True):
+                    test &= groups[i][0] == g
+                    train &= groups[i][0] != g
+                if test.any() and train.sum() >= MIN_TRAIN_ROWS:
+                    label = " & ".join(f"{names[i]}={groups[i][1][g]}"
+                                       for i, g in zip(subset, levels, strict=True))
+                    folds.append(Fold(train=train, test=test, label=f"extreme {label}",
+                                      depth=depth))
+        by_depth.append(folds)
+    return _thinned(by_depth, seed, max_folds)

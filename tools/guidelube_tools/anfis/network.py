@@ -43,6 +43,9 @@ class Anfis:
     lo: FloatArray
     span: FloatArray
     consequent: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))
+    # True: the model works on ln x (lo, span and the premise are in ln units); predict
+    # takes raw x and logs it, export marks every input "transform": "log"
+    log_inputs: bool = False
 
     def __post_init__(self) -> None:
         if self.consequent.size == 0:
@@ -91,6 +94,7 @@ class Anfis:
             lo=self.lo.copy(),
             span=self.span.copy(),
             consequent=self.consequent.copy(),
+            log_inputs=self.log_inputs,
         )
 
     def normalise(self, x_raw: FloatArray) -> FloatArray:
@@ -144,6 +148,9 @@ class Anfis:
     def predict(self, x_raw: FloatArray, chunk_rows: int | None = None) -> FloatArray:
         """Outputs for raw inputs (N, n), computed chunk by chunk."""
         x_raw = np.asarray(x_raw, dtype=np.float64)
+        if self.log_inputs:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x_raw = np.log(x_raw)
         rows = chunk_rows or default_chunk_rows(self)
         out = np.empty(x_raw.shape[0])
         for start in range(0, x_raw.shape[0], rows):

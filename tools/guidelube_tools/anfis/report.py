@@ -202,15 +202,15 @@ def _estimate_rows(label: str, est: Any) -> list[str]:
             f"{_fmt(est.max_ape_pct)} |"]
 
 
-def _levels_lines(levels: dict[str, Any]) -> list[str]:
+def _levels_lines(levels: dict[str, Any], title: str = "grouped CV") -> list[str]:
     bounds = ", ".join(f"{v:g}" for v in levels["levels_n"])
-    lines = ["", f"## Friction levels under grouped CV (level boundaries {bounds} N)", "",
+    lines = ["", f"## Friction levels under {title} (level boundaries {bounds} N)", "",
              "Held-out predictions whose level (the control law's half-open levels, the "
              "config default) is the measured value's, lower (less oil than the "
              "measurement calls for) or higher.", "",
              "| held-out rows | predictions | right | too low | too high |",
              "| --- | --- | --- | --- | --- |"]
-    names = {"all": "all grouped folds", "all_inputs_between": "every input between levels"}
+    names = {"all": f"all {title} folds", "all_inputs_between": "every input between levels"}
     for key, name in names.items():
         if key in levels:
             c = levels[key]
@@ -260,6 +260,8 @@ def metrics_markdown(outcome: TrainOutcome) -> str:
         f"{_fmt(m['train_max_ape_pct'])} |",
     ]
     lines += _estimate_rows("grouped CV (interior levels held out)", cv.grouped if cv else None)
+    if cv is not None and cv.extrapolation is not None:
+        lines += _estimate_rows("extrapolation CV (extreme levels held out)", cv.extrapolation)
     lines += _estimate_rows("random k-fold CV", cv.random if cv else None)
     if "check_rmse" in m:
         lines.append(f"| checking data | - | {_fmt(m['check_rmse'])} | {_fmt(m['check_mape_pct'])} | - |")
@@ -280,28 +282,44 @@ def metrics_markdown(outcome: TrainOutcome) -> str:
                   "(the file's `validation`)."]
     if "grouped_cv_levels" in m:
         lines += _levels_lines(m["grouped_cv_levels"])
+    if "extrapolation_cv_levels" in m:
+        lines += _levels_lines(m["extrapolation_cv_levels"], "extrapolation CV")
+    if "safe_margin" in m:
+        sm = m["safe_margin"]
+        lines += ["", "## Safe friction margin (interior and extrapolation folds pooled)", "",
+                  f"- margin {_fmt(sm['margin_n'])} N: at most 1 in "
+                  f"{round(1 / sm['too_low_target'])} held-out under-predictions exceed it "
+                  f"({_fmt(100 * sm['under_margin_rate'])} % of {sm['rows']}), so at most that "
+                  "share of levels can be too low wherever the level boundaries fall "
+                  "(`validation.safe_margin`, what `friction_margin = \"auto\"` takes by default)",
+                  f"- too low at the held-out conditions: {_fmt(100 * sm['too_low_rate'])} % with "
+                  f"it, {_fmt(100 * sm['too_low_rate_unmargined'])} % without",
+                  f"- oil (base PRI, R = 1, over the same predictions): "
+                  f"{_fmt(sm['oil_vs_no_margin_pct'])} % more than without the margin; saving "
+                  f"against the maker's timer {_fmt(sm['saving_vs_ordinary_pct'])} % "
+                  f"({_fmt(sm['saving_vs_ordinary_unmargined_pct'])} % without the margin)"]
     baselines = [s for s in outcome.scores if s.candidate.is_baseline]
+
+    def row(s: Any) -> str:
+        gr, ex, ra = s.grouped, s.extrapolation, s.random
+        return (f"| {s.candidate.label()} | {_fmt(s.rmse)} | {_fmt(gr.rmse) if gr else '-'} | "
+                f"{_fmt(gr.mape_pct) if gr else '-'} | {_fmt(ex.rmse) if ex else '-'} | "
+                f"{_fmt(ex.mape_pct) if ex else '-'} | {_fmt(ra.rmse) if ra else '-'} | "
+                f"{_fmt(ra.mape_pct) if ra else '-'} |")
+
+    head = ["| set-up | ranking error | grouped RMSE | grouped MAPE % | extrapolation RMSE | "
+            "extrapolation MAPE % | random RMSE | random MAPE % |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     if baselines:
-        lines += ["", "## Baselines (same folds)", "",
-                  "| baseline | grouped RMSE | grouped MAPE % | random RMSE | random MAPE % |",
-                  "| --- | --- | --- | --- | --- |"]
-        for s in baselines:
-            gr, ra = s.grouped, s.random
-            lines.append(f"| {s.candidate.label()} | {_fmt(gr.rmse) if gr else '-'} | "
-                         f"{_fmt(gr.mape_pct) if gr else '-'} | {_fmt(ra.rmse) if ra else '-'} | "
-                         f"{_fmt(ra.mape_pct) if ra else '-'} |")
+        lines += ["", "## Baselines (same folds)", "", *head]
+        lines += [row(s) for s in baselines]
     if outcome.notes:
         lines += ["", *[f"- note: {n}" for n in outcome.notes]]
     if len(outcome.scores) > 1:
         lines += ["", f"## Set-ups by {m.get('selected_by') or 'CV'} error (best first, top 15 "
                   f"of {len(outcome.scores)} scores of {m.get('setups', '-')} set-ups)", "",
-                  "| set-up | grouped RMSE | grouped MAPE % | random RMSE | random MAPE % |",
-                  "| --- | --- | --- | --- | --- |"]
-        for s in outcome.scores[:15]:
-            gr, ra = s.grouped, s.random
-            lines.append(f"| {s.candidate.label()} | {_fmt(gr.rmse) if gr else '-'} | "
-                         f"{_fmt(gr.mape_pct) if gr else '-'} | {_fmt(ra.rmse) if ra else '-'} | "
-                         f"{_fmt(ra.mape_pct) if ra else '-'} |")
+                  *head]
+        lines += [row(s) for s in outcome.scores[:15]]
     lines += ["", "Plots: rmse_per_epoch.png, mfs_*.png, surface_*.png, predicted_vs_actual.png", ""]
     return "\n".join(lines)
 

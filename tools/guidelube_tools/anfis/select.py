@@ -1,15 +1,20 @@
 """Model selection by cross-validation on the training data only: grouped folds that hold
-out whole interior levels (folds.py) beside a seeded random k-fold, and the regression
-baselines in the same search.
+out whole interior levels (interpolation) and extrapolation folds that hold out the lowest
+and the highest level of each input and of pairs of inputs (folds.py), beside a seeded
+random k-fold, and the regression baselines in the same search.
 
 The source's set-up ([4 3 4] MFs, first order: 192 consequent parameters for 48 points)
 interpolates the grid and generalises badly; even a random k-fold flatters every set-up on
 a grid, because each held-out row keeps its neighbours on every side. Candidates are
 therefore ranked by the grouped estimate (the error between training conditions) when the
-data have interior levels, else by the random one. The baselines (linear and quadratic
-regression, baselines.py) are scored first and on the same folds, so the chosen set-up
-is never worse than the best of them on the estimate that ranks, even when the search is
-interrupted.
+data have interior levels, else by the random one; where the data also have extreme
+levels to hold out, the ranking error weighs both: the root of the mean of the interior
+and the extrapolation mean squared errors. The baselines (linear and quadratic
+regression, the power laws: baselines.py) are scored first and on the same folds, so the
+chosen set-up is never worse than the best of them on the estimate that ranks, even when
+the search is interrupted. An extrapolation fold scores each model's own continuation
+past its training range (the shape it carries there), not the edge value the evaluator
+clamps to.
 
 Every candidate's folds are fitted at once (lm.train_batch: one batch, one row weight per
 fold), with the same folds for every candidate.
@@ -24,8 +29,20 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from guidelube_tools.anfis import lm
-from guidelube_tools.anfis.baselines import BASELINES, MAX_QUADRATIC_INPUTS
-from guidelube_tools.anfis.folds import Fold, fold_ids, grouped_folds, random_folds
+from guidelube_tools.anfis.baselines import (
+    BASELINE_LABELS,
+    BASELINES,
+    LOG_BASELINES,
+    MAX_QUADRATIC_INPUTS,
+    continuation,
+)
+from guidelube_tools.anfis.folds import (
+    Fold,
+    extrapolation_folds,
+    fold_ids,
+    grouped_folds,
+    random_folds,
+)
 from guidelube_tools.anfis.hybrid import TrainResult, train
 from guidelube_tools.anfis.init import genfis_fcm, genfis_fcm_batch, genfis_grid
 from guidelube_tools.anfis.mfs import FloatArray
@@ -51,10 +68,11 @@ RACE_FACTOR = 2.0
 
 @dataclass(frozen=True)
 class Candidate:
-    """One set-up: how to initialise the model and how to fit it. `init` "linear" and
-    "quadratic" are the regression baselines (no premise, no optimiser)."""
+    """One set-up: how to initialise the model and how to fit it. `init` "linear",
+    "quadratic", "power" and "power_pairs" are the regression baselines (no premise, no
+    optimiser). `transform` "log": the fuzzy model is trained on ln x (every input)."""
 
-    init: str  # "grid", "fcm", "linear" or "quadratic"
+    init: str  # "grid", "fcm", or a baseline: "linear", "quadratic", "power", "power_pairs"
     mf_type: str
     order: int
     ridge: float
@@ -62,23 +80,30 @@ class Candidate:
     clusters: int = 0
     # LM iterations (1: the initial premise, consequents solved; 0: the run's --epochs)
     iterations: int = 0
+    transform: str = ""  # "" (x itself) or "log" (ln x; the power baselines imply it)
 
     def with_iterations(self, k: int) -> Candidate:
         return Candidate(self.init, self.mf_type, self.order, self.ridge, self.mf_counts,
-                         self.clusters, k)
+                         self.clusters, k, self.transform)
 
     @property
     def is_baseline(self) -> bool:
         return self.init in BASELINES
 
+    @property
+    def log_inputs(self) -> bool:
+        return self.transform == "log" or self.init in LOG_BASELINES
+
     def label(self) -> str:
         if self.is_baseline:
-            return f"{self.init} regression"
+            return BASELINE_LABELS[self.init]
         if self.init == "grid":
             shape = "[" + " ".join(str(m) for m in self.mf_counts) + "]"
         else:
             shape = f"fcm{self.clusters}"
         text = f"{shape} {self.mf_type} order {self.order} ridge {self.ridge:g}"
+        if self.transform:
+            text = f"{self.transform}-input {text}"
         if self.iterations:
             text += f", {self.iterations} LM iteration{'s' if self.iterations > 1 else ''}"
         return text
@@ -86,6 +111,8 @@ class Candidate:
     def as_dict(self) -> dict[str, object]:
         d = asdict(self)
         d["mf_counts"] = list(self.mf_counts)
+        if not self.transform:  # files written before transforms keep their identity
+            del d["transform"]
         return d
 
     def initial(self, x: FloatArray, seed: int) -> Anfis:
@@ -96,10 +123,21 @@ class Candidate:
         raise ValueError(f"{self.label()} has no initial premise")
 
 
-def baseline_candidates(n_inputs: int) -> list[Candidate]:
+def all_positive(x: FloatArray) -> bool:
+    """Every input above 0 on every row: the log transforms are defined."""
+    return bool(x.size) and bool(np.all(x > 0))
+
+
+def baseline_candidates(x: FloatArray) -> list[Candidate]:
+    """Linear and quadratic regression; the power laws when every input is above 0."""
+    n_inputs = x.shape[1]
     out = [Candidate(init="linear", mf_type="gbellmf", order=1, ridge=0.0)]
     if n_inputs <= MAX_QUADRATIC_INPUTS:
         out.append(Candidate(init="quadratic", mf_type="trimf", order=1, ridge=0.0))
+    if all_positive(x):
+        out.append(Candidate(init="power", mf_type="gbellmf", order=1, ridge=0.0))
+        if n_inputs > 1 and n_inputs <= MAX_QUADRATIC_INPUTS:
+            out.append(Candidate(init="power_pairs", mf_type="trimf", order=1, ridge=0.0))
     return out
 
 
@@ -107,7 +145,7 @@ def baseline_candidates(n_inputs: int) -> list[Candidate]:
 class Estimate:
     """Held-out predictions of one CV scheme: every (fold, test row) pair, pooled."""
 
-    method: str  # "grouped-cv" or "random-cv"
+    method: str  # "grouped-cv", "extrapolation-cv" or "random-cv"
     folds: int
     row: np.ndarray  # (M,) row index into the data
     depth: np.ndarray  # (M,) inputs held out by the fold (0 for random folds)
@@ -152,23 +190,50 @@ class Estimate:
                 "residual_quantiles": self.quantiles()}
 
 
+def ranking_error(interior: float, extrapolation: float | None) -> float:
+    """What a search ranks by: the root of the mean of the interior and the extrapolation
+    mean squared errors (each weighs half), or the interior RMSE alone."""
+    if extrapolation is None:
+        return interior
+    return math.sqrt((interior * interior + extrapolation * extrapolation) / 2.0)
+
+
 @dataclass(eq=False)
 class CvScore:
     candidate: Candidate
     random: Estimate | None
     grouped: Estimate | None
     extra: dict[str, float] = field(default_factory=dict)
+    extrapolation: Estimate | None = None
 
     @property
     def ranking(self) -> Estimate:
-        """The estimate that ranks: grouped where the data have interior levels."""
+        """The interpolation estimate: grouped where the data have interior levels."""
         est = self.grouped if self.grouped is not None else self.random
         assert est is not None
         return est
 
     @property
     def rmse(self) -> float:
-        return self.ranking.rmse
+        """The ranking error: interior and extrapolation RMSE weighed (ranking_error)."""
+        ext = self.extrapolation.rmse if self.extrapolation is not None else None
+        return ranking_error(self.ranking.rmse, ext)
+
+    @property
+    def ranked_by(self) -> str:
+        if self.extrapolation is None:
+            return self.ranking.method
+        return f"{self.ranking.method} + extrapolation-cv"
+
+    def held_out(self) -> Estimate:
+        """Interior and extrapolation predictions pooled (what the safe margin reads)."""
+        if self.extrapolation is None:
+            return self.ranking
+        a, b = self.ranking, self.extrapolation
+        return Estimate("grouped+extrapolation-cv", a.folds + b.folds,
+                        np.concatenate([a.row, b.row]), np.concatenate([a.depth, b.depth]),
+                        np.concatenate([a.actual, b.actual]),
+                        np.concatenate([a.predicted, b.predicted]))
 
     @property
     def mape_pct(self) -> float:
@@ -180,7 +245,9 @@ class CvScore:
 
     def as_dict(self) -> dict[str, object]:
         d: dict[str, object] = {"setup": self.candidate.label(), **self.candidate.as_dict()}
-        for name, est in (("grouped", self.grouped), ("random", self.random)):
+        d["ranking_error"] = self.rmse
+        for name, est in (("grouped", self.grouped), ("extrapolation", self.extrapolation),
+                          ("random", self.random)):
             if est is not None:
                 d[f"{name}_cv_rmse"] = est.rmse
                 d[f"{name}_cv_mape_pct"] = est.mape_pct
@@ -219,7 +286,7 @@ def default_candidates(x: FloatArray) -> list[Candidate]:
         if shape not in shapes and math.prod(shape) <= MAX_GRID_RULES:
             shapes.append(shape)
     ridges = (1e-9, 1e-4, 1e-1)
-    out = baseline_candidates(n_in)
+    out = baseline_candidates(x)
     out += [
         Candidate(init="grid", mf_type=t, order=o, ridge=r, mf_counts=s)
         for s in shapes for t in ("gbellmf", "gaussmf") for o in (0, 1) for r in ridges
@@ -229,6 +296,17 @@ def default_candidates(x: FloatArray) -> list[Candidate]:
         if clusters < n_rows and consequent_count(clusters, n_in, 1) <= n_rows:
             out += [Candidate(init="fcm", mf_type="gaussmf", order=1, ridge=r,
                               clusters=clusters) for r in ridges]
+    if all_positive(x):
+        # first-order Sugeno models on the logs of the inputs (a power law's coordinates):
+        # the smallest grid and the smaller rule base, the shapes that can carry a trend
+        two = (2,) * n_in
+        if consequent_count(math.prod(two), n_in, 1) <= n_rows and math.prod(two) <= MAX_GRID_RULES:
+            out += [Candidate(init="grid", mf_type=t, order=1, ridge=r, mf_counts=two,
+                              transform="log")
+                    for t in ("gbellmf", "gaussmf") for r in ridges]
+        if 4 < n_rows and consequent_count(4, n_in, 1) <= n_rows:
+            out += [Candidate(init="fcm", mf_type="gaussmf", order=1, ridge=r, clusters=4,
+                              transform="log") for r in ridges]
     return out
 
 
@@ -273,10 +351,13 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
     its dict holds only the counts up to RACE_AFTER."""
     first = group[0]
     if first.is_baseline:
-        fit = BASELINES[first.init]
+        # the closed form: outside a fold's range (extrapolation folds) the continuation
         with np.errstate(all="ignore"):
-            return [{0: np.stack([fit(x[f.train], y[f.train]).predict(x) for f in folds])}
+            return [{0: np.stack([continuation(first.init, x[f.train], y[f.train], x)
+                                  for f in folds])}
                     for _ in group]
+    if first.log_inputs:
+        x = np.log(x)  # the model's coordinates: every fold trains and predicts on ln x
     if optimiser == "lm":
         lo = x.min(axis=0).astype(np.float64)
         span = (x.max(axis=0) - lo).astype(np.float64)
@@ -363,34 +444,44 @@ def cross_validate(
     candidate: Candidate | list[Candidate], x: FloatArray, y: FloatArray, random: list[Fold],
     grouped: list[Fold], epochs: int, seed: int, optimiser: str = "lm",
     should_stop: Callable[[], bool] | None = None, race_against: float | None = None,
+    extrapolation: list[Fold] | None = None,
 ) -> list[CvScore] | None:
-    """Both estimates of a candidate (or of a group differing only in the ridge), all
+    """The estimates of a candidate (or of a group differing only in the ridge), all
     folds fitted in one batch; with LM one score per iteration count (ITERATION_CHOICES up
-    to `epochs`). `race_against`: the best ranking RMSE so far, to race against (see
-    RACE_AFTER; a raced candidate has no scores past it). None if stopped."""
+    to `epochs`). `race_against`: the best ranking error so far, to race against (see
+    RACE_AFTER; a raced candidate has no scores past it). `extrapolation`: folds that hold
+    out extreme levels (scored apart, weighed into the ranking). None if stopped."""
     group = candidate if isinstance(candidate, list) else [candidate]
-    folds = [*random, *grouped]
+    extra = list(extrapolation or ())
+    folds = [*random, *grouped, *extra]
     race = None
     if race_against is not None and math.isfinite(race_against):
-        ranking = range(len(random), len(folds)) if grouped else range(len(random))
-        tests = [(k, np.flatnonzero(folds[k].test)) for k in ranking]
-        held = np.concatenate([idx for _, idx in tests])
+        n_interp = len(random) + len(grouped)
+        ranking = range(len(random), n_interp) if grouped else range(len(random))
+        parts = [ranking] + ([range(n_interp, len(folds))] if extra else [])
+        tests = [[(k, np.flatnonzero(folds[k].test)) for k in part] for part in parts]
+        held = [np.concatenate([idx for _, idx in t]) for t in tests]
 
         def rank(pred: FloatArray) -> float:
-            """The ranking estimate's RMSE (as Estimate.rmse) of (F, N) predictions."""
-            e = np.concatenate([pred[k, idx] for k, idx in tests]) - y[held]
-            return float(np.sqrt(np.mean(e * e))) if np.all(np.isfinite(e)) else math.inf
+            """The ranking error (as CvScore.rmse) of (F, N) predictions."""
+            rmses = []
+            for t, h in zip(tests, held, strict=True):
+                e = np.concatenate([pred[k, idx] for k, idx in t]) - y[h]
+                if not np.all(np.isfinite(e)):
+                    return math.inf
+                rmses.append(float(np.sqrt(np.mean(e * e))))
+            return ranking_error(rmses[0], rmses[1] if len(rmses) > 1 else None)
 
         race = (rank, race_against)
     found = fold_predictions(group, x, y, folds, epochs, seed, optimiser, should_stop, race)
     if found is None:
         return None
     return [s for cand, by_count in zip(group, found, strict=True)
-            for s in _scores(cand, by_count, folds, len(random), y)]
+            for s in _scores(cand, by_count, folds, len(random), y, len(extra))]
 
 
 def _scores(candidate: Candidate, by_count: dict[int, FloatArray], folds: list[Fold],
-            n_random: int, y: FloatArray) -> list[CvScore]:
+            n_random: int, y: FloatArray, n_extrapolation: int = 0) -> list[CvScore]:
 
     def estimate(method: str, part: range, pred: FloatArray) -> Estimate | None:
         if not part:
@@ -402,10 +493,13 @@ def _scores(candidate: Candidate, by_count: dict[int, FloatArray], folds: list[F
         return Estimate(method, len(part), r, depth, y[r], p)
 
     out = []
+    n_interp = len(folds) - n_extrapolation
     for k, pred in by_count.items():
         cand = candidate.with_iterations(k) if k else candidate
         out.append(CvScore(cand, estimate("random-cv", range(n_random), pred),
-                           estimate("grouped-cv", range(n_random, len(folds)), pred)))
+                           estimate("grouped-cv", range(n_random, n_interp), pred),
+                           extrapolation=estimate("extrapolation-cv",
+                                                  range(n_interp, len(folds)), pred)))
     return out
 
 
@@ -433,12 +527,15 @@ def select(
     """Score every candidate on the same folds; best (lowest ranking RMSE) first, the
     baselines scored before the rest. Stopping keeps the candidates scored so far. With
     `race` (LM), a set-up far behind the best so far stops early (RACE_AFTER)."""
-    random, grouped = make_folds(x, names or [f"x{i + 1}" for i in range(x.shape[1])], folds, seed)
+    labels = names or [f"x{i + 1}" for i in range(x.shape[1])]
+    random, grouped = make_folds(x, labels, folds, seed)
+    # extreme levels held out only beside interior ones (a grid to interpolate on)
+    extrapolation = extrapolation_folds(x, labels, seed) if grouped else []
     ordered = sorted(candidates, key=lambda c: not c.is_baseline)
     # set-ups that differ only in the ridge train as one batch (LM), baselines one by one
     groups: dict[tuple[object, ...], list[Candidate]] = {}
     for c in ordered:
-        key = (c.init, c.mf_type, c.order, c.mf_counts, c.clusters, c.iterations)
+        key = (c.init, c.mf_type, c.order, c.mf_counts, c.clusters, c.iterations, c.transform)
         groups.setdefault(key if not c.is_baseline and optimiser == "lm" else (id(c),), []).append(c)
     scores: list[CvScore] = []
     interrupted = False
@@ -447,7 +544,7 @@ def select(
     for group in groups.values():
         best = min((sc.rmse for sc in scores), default=None) if race else None
         found = cross_validate(group, x, y, random, grouped, epochs, seed, optimiser,
-                               should_stop, race_against=best)
+                               should_stop, race_against=best, extrapolation=extrapolation)
         if found is None:
             interrupted = True
             break
@@ -467,9 +564,9 @@ def select(
 
 def complexity(c: Candidate) -> int:
     """Parameters, roughly: what a tie between two set-ups is broken by."""
-    if c.init == "linear":
+    if c.init in ("linear", "power"):
         return len(c.mf_counts) + 1 if c.mf_counts else 1
-    if c.init == "quadratic":
+    if c.init in ("quadratic", "power_pairs"):
         return 2
     rules = math.prod(c.mf_counts) if c.init == "grid" else c.clusters
     size = rules * (len(c.mf_counts) + 1 if c.order == 1 else 1) if c.mf_counts else rules
@@ -480,7 +577,18 @@ def fit(candidate: Candidate, x: FloatArray, y: FloatArray, epochs: int, seed: i
         optimiser: str = "lm", check: tuple[FloatArray, FloatArray] | None = None,
         on_epoch: Callable[[int, float, float | None], None] | None = None,
         should_stop: Callable[[], bool] | None = None) -> tuple[Anfis, TrainResult]:
-    """Train the candidate on all of x, y; returns the initial model and the result."""
+    """Train the candidate on all of x, y (raw units); returns the initial model and the
+    result (a log-input model trains on ln x and predicts from raw x)."""
+    if candidate.log_inputs and not candidate.is_baseline:
+        logged = (np.log(check[0]), check[1]) if check is not None else None
+        initial, result = fit(Candidate(candidate.init, candidate.mf_type, candidate.order,
+                                        candidate.ridge, candidate.mf_counts,
+                                        candidate.clusters, candidate.iterations),
+                              np.log(x), y, epochs, seed, optimiser, logged, on_epoch,
+                              should_stop)
+        initial.log_inputs = True
+        result.model.log_inputs = True
+        return initial, result
     if candidate.is_baseline:
         model = BASELINES[candidate.init](x, y)
         err = model.predict(x) - y
@@ -507,6 +615,7 @@ def fit(candidate: Candidate, x: FloatArray, y: FloatArray, epochs: int, seed: i
 
 
 __all__ = ["OPTIMISERS", "Candidate", "CvScore", "Estimate", "Selection", "cross_validate",
+           "all_positive", "baseline_candidates", "extrapolation_folds", "ranking_error",
            "RACE_AFTER", "RACE_FACTOR", "default_candidates", "fit", "fold_predictions", "fold_ids",
            "make_folds", "mape_pct",
            "select"]

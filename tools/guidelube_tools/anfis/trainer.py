@@ -38,6 +38,7 @@ from guidelube_tools.anfis.select import (
     baseline_candidates,
     cross_validate,
     default_candidates,
+    extrapolation_folds,
     fit,
     make_folds,
     mape_pct,
@@ -207,7 +208,7 @@ def candidates_for(opt: TrainOptions, x: np.ndarray) -> list[Candidate]:
         # a fixed --epochs (or --cv-epochs) fixes the LM iterations: no early-stopping search
         base = [c.with_iterations(opt.cv_epochs or opt.epochs) for c in base]
     if not narrowed(opt):
-        base = baseline_candidates(x.shape[1]) + base
+        base = baseline_candidates(x) + base
     return base
 
 
@@ -250,7 +251,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     candidates = candidates_for(opt, data.x)
     if not candidates:
         raise InputError("the options leave no set-up to train (check --clusters against the rows)")
-    search = candidates if not narrowed(opt) else baseline_candidates(data.x.shape[1]) + candidates
+    search = candidates if not narrowed(opt) else baseline_candidates(data.x) + candidates
     notes: list[str] = []
     interrupted = False
     folds = min(opt.folds, data.x.shape[0])
@@ -272,9 +273,10 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
                            race=racing)
         scores, raced = selection.scores, selection.raced
         if raced:
-            notes.append(f"{len(raced)} of the {len(search) - len(baseline_candidates(data.x.shape[1]))} "
+            notes.append(f"{len(raced)} of the {len(search) - len(baseline_candidates(data.x))} "
                          f"fuzzy set-ups stopped after {RACE_AFTER} LM iterations (racing): their "
-                         f"{scores[0].ranking.method} RMSE was over {RACE_FACTOR:g}x the best so far")
+                         f"ranking error ({scores[0].ranked_by}) was over {RACE_FACTOR:g}x the "
+                         "best so far")
         allowed = [s for s in scores if s.candidate in candidates
                    or s.candidate.with_iterations(0) in candidates]
         if selection.interrupted:
@@ -282,6 +284,10 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
             if not allowed:
                 raise Interrupted("interrupted before any set-up was scored; nothing written")
             notes.append(f"interrupted: {len(scores)} of {len(search)} set-ups scored")
+        allowed, held_back = extrapolation_guard(allowed, scores, narrowed(opt))
+        if held_back:
+            notes.append(f"{held_back} set-up(s) ranked above the one written extrapolate worse "
+                         "than the best baseline (extrapolation-cv RMSE): not shipped")
         cv = allowed[0]
         chosen = cv.candidate
         if cv.grouped is None:
@@ -290,8 +296,10 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         best_baseline = next((s for s in scores if s.candidate.is_baseline), None)
         if best_baseline is not None and best_baseline.rmse < cv.rmse:
             notes.append(f"the {best_baseline.candidate.label()} baseline is better on the "
-                         f"{cv.ranking.method} estimate (RMSE {best_baseline.rmse:.4g} against "
-                         f"{cv.rmse:.4g}): the set-up was fixed by the options")
+                         f"{cv.ranked_by} estimate (ranking error {best_baseline.rmse:.4g} "
+                         f"against {cv.rmse:.4g}): the set-up was fixed by the options")
+        if cv.extrapolation is not None:
+            notes.append(extrapolation_note(cv, scores))
     else:
         chosen = candidates[0]
         notes.append("fewer than 4 rows: no cross-validation")
@@ -315,6 +323,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     role = opt.role or role
     rand = cv.random if cv else None
     grouped = cv.grouped if cv else None
+    extra = cv.extrapolation if cv else None
     metrics: dict[str, Any] = {
         "setup": chosen.label(),
         "rules": model.n_rules,
@@ -325,12 +334,18 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "train_mape_pct": mape_pct(data.y, pred),
         "train_max_ape_pct": float(np.max(np.abs(err[data.y != 0] / data.y[data.y != 0])) * 100)
         if np.any(data.y != 0) else math.nan,
-        "selected_by": cv.ranking.method if cv else None,
+        "selected_by": cv.ranked_by if cv else None,
+        "ranking_error": cv.rmse if cv else None,
         "grouped_cv_rmse": grouped.rmse if grouped else None,
         "grouped_cv_mape_pct": grouped.mape_pct if grouped else None,
         "grouped_cv_max_ape_pct": grouped.max_ape_pct if grouped else None,
         "grouped_cv_folds": grouped.folds if grouped else None,
         "grouped_cv_rows": int(grouped.actual.size) if grouped else None,
+        "extrapolation_cv_rmse": extra.rmse if extra else None,
+        "extrapolation_cv_mape_pct": extra.mape_pct if extra else None,
+        "extrapolation_cv_max_ape_pct": extra.max_ape_pct if extra else None,
+        "extrapolation_cv_folds": extra.folds if extra else None,
+        "extrapolation_cv_rows": int(extra.actual.size) if extra else None,
         "cv_rmse": rand.rmse if rand else None,
         "cv_mape_pct": rand.mape_pct if rand else None,
         "cv_folds": rand.folds if rand else None,
@@ -344,8 +359,14 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "best_epoch": result.best_epoch,
         "interrupted": interrupted,
     }
+    margin: dict[str, Any] | None = None
     if role == "friction" and grouped is not None:
         metrics["grouped_cv_levels"] = level_counts(grouped)
+        if extra is not None:
+            metrics["extrapolation_cv_levels"] = level_counts(extra)
+        if cv is not None:
+            margin = safe_margin(cv.held_out())
+            metrics["safe_margin"] = margin
     if check is not None:
         cpred = model.predict(check.x)
         cerr = cpred - check.y
@@ -380,37 +401,147 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "metrics": {k: v for k, v in metrics.items()
                     if k in ("setup", "train_rmse", "train_mape_pct", "train_max_ape_pct",
                              "selected_by", "grouped_cv_rmse", "grouped_cv_mape_pct",
-                             "grouped_cv_folds", "cv_rmse", "cv_mape_pct", "cv_folds",
+                             "grouped_cv_folds", "extrapolation_cv_rmse",
+                             "extrapolation_cv_mape_pct", "extrapolation_cv_folds",
+                             "cv_rmse", "cv_mape_pct", "cv_folds",
                              "check_rmse", "check_mape_pct", "best_epoch", "epochs_run",
                              "interrupted") and v is not None},
         "created": created_time(),
     }
     name = opt.name or f"{role}_{'faithful' if opt.faithful else 'default'}"
     how = ("the source's set-up (interpolates its grid)" if opt.faithful
-           else f"chosen by {cv.ranking.method if cv else 'no'} CV among {metrics['setups']} set-ups")
+           else f"chosen by {cv.ranked_by if cv else 'no'} CV among {metrics['setups']} set-ups")
     description = f"{out_name} over {', '.join(input_names)}: {chosen.label()}, {how}"
     fis = to_fis_model(
         model, name=name, role=role, input_names=input_names, output_name=out_name,
         output_range=(float(data.y.min()), float(data.y.max())), description=description,
         provenance=provenance, axis=axis,
-        validation=validation_of(grouped) if grouped is not None else None,
+        validation=validation_of(grouped, extra, margin) if grouped is not None else None,
         training_domain=training_domain(data.x, input_names),
+        input_ranges=[(float(lo), float(hi)) for lo, hi in
+                      zip(data.x.min(axis=0), data.x.max(axis=0), strict=True)],
     )
     return TrainOutcome(fis=fis, result=result, initial=initial, candidate=chosen, cv=cv,
                         scores=scores, metrics=metrics, options=options, dataset=data,
                         check=check, interrupted=interrupted, notes=notes)
 
 
-def validation_of(est: Estimate) -> dict[str, Any] | None:
-    """The file's `validation` block: the grouped estimate of the set-up written."""
+def _held_out_block(est: Estimate, method: str) -> dict[str, Any] | None:
     summary = est.summary()
     values = [summary["rmse"], summary["mape_pct"], summary["max_ape_pct"],
               *est.quantiles().values()]
     if not all(isinstance(v, float) and math.isfinite(v) for v in values):
         return None
-    return {"method": "grouped-cv", "folds": est.folds, "rows": int(est.actual.size),
+    return {"method": method, "folds": est.folds, "rows": int(est.actual.size),
             "mape_pct": est.mape_pct, "max_ape_pct": est.max_ape_pct, "rmse": est.rmse,
             "residual_quantiles": est.quantiles()}
+
+
+def validation_of(est: Estimate, extrapolation: Estimate | None = None,
+                  margin: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """The file's `validation` block: the grouped (interior) estimate of the set-up
+    written, its extrapolation estimate, and the safe friction margin (friction models)."""
+    out = _held_out_block(est, "grouped-cv")
+    if out is None:
+        return None
+    if extrapolation is not None:
+        block = _held_out_block(extrapolation, "extrapolation-cv")
+        if block is not None:
+            out["extrapolation"] = block
+    if margin is not None:
+        out["safe_margin"] = {k: margin[k] for k in SAFE_MARGIN_FIELDS}
+    return out
+
+
+def extrapolation_guard(allowed: list[CvScore], scores: list[CvScore],
+                        narrowed_search: bool) -> tuple[list[CvScore], int]:
+    """The default search never ships a set-up that extrapolates worse than the best
+    baseline (lowest extrapolation-cv RMSE among them): such set-ups move behind every
+    one that does not (kept, so an options-narrowed search still has its set-up). Returns
+    the reordered list and how many were moved from above the new first."""
+    if narrowed_search:
+        return allowed, 0
+    base = [s.extrapolation.rmse for s in scores
+            if s.candidate.is_baseline and s.extrapolation is not None]
+    if not base:
+        return allowed, 0
+    bound = min(base)
+    ok = [s for s in allowed if s.extrapolation is None or s.candidate.is_baseline
+          or s.extrapolation.rmse <= bound]
+    if not ok:
+        return allowed, 0
+    moved = allowed.index(ok[0])
+    return ok + [s for s in allowed if s not in ok], moved
+
+
+def extrapolation_note(cv: CvScore, scores: list[CvScore]) -> str:
+    """How the set-up written extrapolates, against the baselines."""
+    assert cv.extrapolation is not None
+    parts = [f"{s.candidate.label()} {s.extrapolation.rmse:.4g}" for s in scores
+             if s.candidate.is_baseline and s.extrapolation is not None]
+    return (f"extrapolation-cv ({cv.extrapolation.folds} folds, {cv.extrapolation.actual.size} "
+            f"held-out rows): RMSE {cv.extrapolation.rmse:.4g}, MAPE "
+            f"{cv.extrapolation.mape_pct:.3g} % (interior {cv.ranking.rmse:.4g}); baselines: "
+            + ", ".join(parts))
+
+
+# the safe margin keeps too-low levels at or below this share of the held-out predictions
+SAFE_MARGIN_TOO_LOW = 0.05
+SAFE_MARGIN_FIELDS = ("margin_n", "too_low_target", "under_margin_rate", "too_low_rate",
+                      "too_low_rate_unmargined", "rows", "levels_n", "oil_vs_no_margin_pct",
+                      "saving_vs_ordinary_pct", "saving_vs_ordinary_unmargined_pct")
+
+
+def safe_margin(est: Estimate, levels_n: tuple[float, ...] | None = None,
+                base_pri_s: tuple[float, ...] | None = None,
+                target: float = SAFE_MARGIN_TOO_LOW) -> dict[str, Any]:
+    """The friction margin (N) that keeps too-low levels at or below `target` of the
+    held-out predictions wherever the level boundaries fall: a level too low needs the
+    measured friction more than the margin above the prediction, so the margin is the
+    smallest value (to 0.01 N, upwards) that at most `target` of the held-out
+    under-predictions (measured - predicted) exceed. Read on the interior and the
+    extrapolation folds pooled (CvScore.held_out). A count of too-low levels at the
+    held-out conditions themselves (the control law's half-open levels: a prediction p
+    gets the level of p + margin) depends on where the grid's frictions sit against the
+    boundaries (on the source's grid it allowed a third of this margin); it is reported
+    beside it, with and without the margin, and so is the cost: the base PRI summed over
+    the same predictions (R = 1) against no margin and against the maker's timer (the
+    highest base PRI)."""
+    from bisect import bisect_left
+
+    from guidelube.core import source  # the config's defaults, without the config models
+
+    bounds = levels_n if levels_n is not None else source.FRICTION_LEVELS_N
+    pri = base_pri_s if base_pri_s is not None else source.BASE_PRI_S
+    actual = np.asarray(est.actual, dtype=np.float64)
+    pred = np.asarray(est.predicted, dtype=np.float64)
+    under = np.sort(actual - pred)[::-1]  # largest under-prediction first
+    allowed = int(math.floor(target * actual.size + 1e-9))
+    margin = 0.0
+    if allowed < under.size and under[allowed] > 0:
+        margin = math.ceil(float(under[allowed]) * 100.0 - 1e-9) / 100.0
+        while np.sum(under > margin) > allowed:  # rounding never leaves more above it
+            margin = round(margin + 0.01, 2)
+
+    def levels(values: np.ndarray) -> np.ndarray:
+        return np.array([bisect_left(bounds, float(v)) for v in values])
+
+    lv_a, lv0, lvm = levels(actual), levels(pred), levels(pred + margin)
+    oil0 = float(sum(pri[k] for k in lv0))
+    oilm = float(sum(pri[k] for k in lvm))
+    ordinary = float(max(pri)) * actual.size
+    return {
+        "margin_n": margin,
+        "too_low_target": target,
+        "under_margin_rate": float(np.mean(actual - pred > margin)),
+        "too_low_rate": float(np.mean(lvm < lv_a)),
+        "too_low_rate_unmargined": float(np.mean(lv0 < lv_a)),
+        "rows": int(actual.size),
+        "levels_n": [float(b) for b in bounds],
+        "oil_vs_no_margin_pct": (oilm / oil0 - 1.0) * 100.0 if oil0 > 0 else 0.0,
+        "saving_vs_ordinary_pct": (1.0 - oilm / ordinary) * 100.0,
+        "saving_vs_ordinary_unmargined_pct": (1.0 - oil0 / ordinary) * 100.0,
+    }
 
 
 # The search cross-validates on at most this many rows (a seeded sample of larger data):
@@ -527,7 +658,9 @@ def cv_of(candidate: Candidate, data: Dataset, folds: int, epochs: int, seed: in
     """Both CV estimates of one set-up on a data set, one score per LM iteration count
     (used by the tests); None if stopped."""
     random, grouped = make_folds(data.x, list(data.inputs), folds, seed)
-    return cross_validate(candidate, data.x, data.y, random, grouped, epochs, seed, optimiser)
+    extra = extrapolation_folds(data.x, list(data.inputs), seed) if grouped else []
+    return cross_validate(candidate, data.x, data.y, random, grouped, epochs, seed, optimiser,
+                          extrapolation=extra)
 
 
 __all__ = ["TrainOptions", "TrainOutcome", "Progress", "run_training", "asdict"]
