@@ -159,8 +159,14 @@ def main() -> int:
     file_q = (outcome.fis.validation.residual_quantiles.model_dump()
               if outcome.fis.validation is not None else None)
 
+    safe = (outcome.fis.validation.safe_margin
+            if outcome.fis.validation is not None else None)
     names = ["none"] + [f"{m:g} N" for m in FIXED_MARGINS_N] + [f'"auto" {k}' for k in QUANTILES]
     margins = [0.0, *FIXED_MARGINS_N, *[q[k] for k in QUANTILES]]
+    if safe is not None:  # the default "auto" (friction_margin_quantile = "safe")
+        names.append('"auto" safe (default)')
+        margins.append(float(safe.margin_n))
+    extra = outcome.cv.extrapolation if outcome.cv is not None else None
     deepest = int(np.max(grouped.depth)) if len(grouped.depth) else 0
     between = np.asarray(grouped.depth) == deepest
     s_pred, s_act = mixed_shift(outcome.fis, args.samples, args.seed)
@@ -170,6 +176,10 @@ def main() -> int:
             score(g_pred[between], g_act[between], m, control) for m in margins],
         "mixed_shift": [score(s_pred, s_act, m, control) for m in margins],
     }
+    if extra is not None:
+        results["extrapolation_cv"] = [
+            score(np.asarray(extra.predicted, dtype=float), np.asarray(extra.actual, dtype=float),
+                  m, control) for m in margins]
     when = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     machine = (f"{platform.machine()}, {os.cpu_count()} CPUs, Linux {platform.release()}, "
                f"Python {platform.python_version()}, numpy {np.__version__}")
@@ -187,7 +197,9 @@ def main() -> int:
         f"absolute residual quantiles p50 {q['p50']:.2f}, p90 {q['p90']:.2f}, "
         f"p95 {q['p95']:.2f}, max {q['max']:.2f} N"
         + (f" (the file's validation says p90 {file_q['p90']:.2f} N)" if file_q else "")
-        + ". \"auto\" margins use these.",
+        + ". \"auto\" margins use these; \"auto\" safe is the file's `validation.safe_margin` "
+        + (f"({safe.margin_n:g} N: at most 1 in 20 held-out under-predictions of the interior "
+           "and extrapolation folds exceed it)" if safe is not None else "(none)") + ".",
         "",
         "Oil per cycle at R = 1 (the level's base PRI x 1.8 ml/s), saved against the ordinary "
         "54 ml; \"oil short\" is the mean shortfall against the level the true friction calls "
@@ -203,6 +215,9 @@ def main() -> int:
         "",
         *table(results["grouped_cv_all_inputs_between"], names),
         "",
+        *([f"## Extrapolation CV (the lowest or highest level of an input, or of two, held "
+           f"out: {len(extra.actual)} predictions)", "", *table(results["extrapolation_cv"], names),
+           ""] if extra is not None else []),
         f"## Mixed simulated shift ({args.samples} conditions, seed {args.seed})",
         "",
         "Half uniform over the input ranges, a quarter on the grid, a quarter near the five "

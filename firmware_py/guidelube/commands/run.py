@@ -63,7 +63,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         description="Write the cutting windows the controller recorded as CSV: time, "
         "conditions, IM (IZ_lubricated_A: measured with lubrication, not the dry current), "
         "X (IX_lubricated_A) and spindle current, temperatures, mode, time since the last "
-        "lubrication. Windows without cutting conditions are skipped and counted.")
+        "lubrication, and model_drift (1 for a window inside a model_drift warning's run: "
+        "conditions the models do not cover, to retrain on). Windows without cutting "
+        "conditions are skipped and counted.")
     _db_args(c)
     c.add_argument("--since", default=None, metavar="WHEN",
                    help="ISO date/time (local) or epoch seconds; default: everything")
@@ -586,7 +588,7 @@ def _parse_since(text: str | None) -> float:
 # model predicts the dry current and `guidelube train` must not mistake one for the other.
 CUT_COLUMNS = ["time", "started_at", "ended_at", "duration_s", "speed_rpm", "doc_mm",
                "feed_mm_rev", "IZ_lubricated_A", "IX_lubricated_A", "spindle_A", "mode",
-               "since_lube_s"]
+               "since_lube_s", "model_drift"]
 CONDITION_KEYS = ("speed_rpm", "doc_mm", "feed_mm_rev")
 # `export cuts --dry`: the engineer states the windows were cut dry (the box cannot know)
 DRY_LABELS = {"IZ_lubricated_A": "IZ_A", "IX_lubricated_A": "IX_A"}
@@ -604,6 +606,7 @@ def export_cuts_handler(args: argparse.Namespace) -> int:
     try:
         with reading(path):
             cuts = store.cuts(since)
+            drift = drift_periods(store.conn)
     finally:
         store.close()
     temp_names = sorted({k for c in cuts for k in c["temperatures"]})
@@ -623,6 +626,7 @@ def export_cuts_handler(args: argparse.Namespace) -> int:
             _num(c["speed_rpm"]), _num(c["doc_mm"]), _num(c["feed_mm_rev"]), _num(c["im_a"]),
             _num(c["x_current_a"]), _num(c["spindle_current_a"]), c["mode"],
             _num(c["since_lube_s"]),
+            int(any(lo <= c["started_at"] <= hi for lo, hi in drift)),
         ] + [_num(c["temperatures"].get(n)) for n in temp_names])
     note = f"; {skipped} skipped (no cutting conditions)" if skipped else ""
     if args.file == "-":
@@ -644,6 +648,26 @@ def export_cuts_handler(args: argparse.Namespace) -> int:
         raise ConfigError(f"{out}: cannot write: {exc.strerror}") from None
     print(f"{len(rows)} cutting windows written to {out}{note}", file=sys.stderr)
     return 0
+
+
+def drift_periods(conn: Any) -> list[tuple[float, float]]:
+    """The model_drift warnings' runs, [first drifting cut, cleared] (still active: open
+    ended), from the alarm history; a run's start is in its details (`run_started_at`),
+    else the alarm's raising."""
+    import json
+    import math
+
+    out = []
+    for raised, cleared, details in conn.execute(
+        "SELECT raised_at, cleared_at, details FROM alarms WHERE code = 'model_drift'"
+    ):
+        try:
+            start = json.loads(details).get("run_started_at")
+        except (ValueError, AttributeError):
+            start = None
+        lo = float(start) if isinstance(start, int | float) else float(raised)
+        out.append((min(lo, float(raised)), float(cleared) if cleared is not None else math.inf))
+    return out
 
 
 def _num(v: Any) -> str:

@@ -118,26 +118,41 @@ BASELINE_LABELS = {"linear": "linear regression", "quadratic": "quadratic regres
                    "power_pairs": "power law with interactions (logs and their products)"}
 
 
+def _features(z: FloatArray, terms: str) -> FloatArray:
+    if terms == "linear":
+        return np.column_stack([np.ones(z.shape[0]), z])
+    return quadratic_features(z, squares=terms == "quadratic")
+
+
+def _poly_value(x: FloatArray, y: FloatArray, at: FloatArray, terms: str) -> FloatArray:
+    lo, span = training_range(x)
+    coef = _lstsq(_features((x - lo) / span, terms), y, BASELINE_RIDGE)
+    return _features((at - lo) / span, terms) @ coef
+
+
 def quadratic_value(x: FloatArray, y: FloatArray, at: FloatArray,
                     squares: bool = True) -> FloatArray:
     """The plain polynomial fit evaluated at `at` (its continuation outside the range;
     the tests' check of the FIS form)."""
-    lo, span = training_range(x)
-    coef = _lstsq(quadratic_features((x - lo) / span, squares), y, BASELINE_RIDGE)
-    return quadratic_features((at - lo) / span, squares) @ coef
+    return _poly_value(x, y, at, "quadratic" if squares else "pairs")
+
+
+# baseline -> (inputs in logs, the polynomial's terms): the same least squares as its fit
+_CLOSED_FORMS = {"linear": (False, "linear"), "quadratic": (False, "quadratic"),
+                 "power": (True, "linear"), "power_pairs": (True, "pairs")}
 
 
 def continuation(name: str, x: FloatArray, y: FloatArray, at: FloatArray) -> FloatArray:
     """Baseline `name` fitted on x, y, evaluated by its own closed form at `at` (inside
     the range the same values as its FIS form; outside it, the polynomial's continuation,
-    which the grid form's triangles do not give)."""
-    if name in ("linear", "power"):
-        return BASELINES[name](x, y).predict(at)  # one rule: exact everywhere
-    if name == "quadratic":
-        return quadratic_value(x, y, at)
-    if name == "power_pairs":
-        return quadratic_value(np.log(x), y, np.log(at), squares=False)
-    raise ValueError(f"no baseline {name!r}")
+    which the grid form's triangles do not give). The same least squares as the fit, on
+    plain arrays: the search calls it once per fold."""
+    if name not in _CLOSED_FORMS:
+        raise ValueError(f"no baseline {name!r}")
+    logs, terms = _CLOSED_FORMS[name]
+    if logs:
+        return _poly_value(np.log(x), y, np.log(at), terms)
+    return _poly_value(x, y, at, terms)
 
 
 __all__ = ["BASELINES", "BASELINE_LABELS", "LOG_BASELINES", "continuation", "fit_linear",

@@ -22,6 +22,7 @@ fold), with the same folds for every candidate.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -156,8 +157,9 @@ class Estimate:
     def residual(self) -> FloatArray:
         return self.predicted - self.actual
 
-    @property
+    @functools.cached_property
     def rmse(self) -> float:
+        # cached: the search ranks and races on it over and over (the arrays never change)
         e = self.residual
         return float(np.sqrt(np.mean(e * e))) if np.all(np.isfinite(e)) else math.inf
 
@@ -213,7 +215,7 @@ class CvScore:
         assert est is not None
         return est
 
-    @property
+    @functools.cached_property
     def rmse(self) -> float:
         """The ranking error: interior and extrapolation RMSE weighed (ranking_error)."""
         ext = self.extrapolation.rmse if self.extrapolation is not None else None
@@ -529,8 +531,11 @@ def select(
     `race` (LM), a set-up far behind the best so far stops early (RACE_AFTER)."""
     labels = names or [f"x{i + 1}" for i in range(x.shape[1])]
     random, grouped = make_folds(x, labels, folds, seed)
-    # extreme levels held out only beside interior ones (a grid to interpolate on)
-    extrapolation = extrapolation_folds(x, labels, seed) if grouped else []
+    # extreme levels held out only beside interior ones (a grid to interpolate on), and
+    # with LM, whose batch takes the extra folds at a fraction of their count; MATLAB's
+    # step rule (--faithful, --optimiser matlab) trains fold by fold, where they would
+    # double the search: it ranks by the interior folds alone
+    extrapolation = extrapolation_folds(x, labels, seed) if grouped and optimiser == "lm" else []
     ordered = sorted(candidates, key=lambda c: not c.is_baseline)
     # set-ups that differ only in the ridge train as one batch (LM), baselines one by one
     groups: dict[tuple[object, ...], list[Candidate]] = {}

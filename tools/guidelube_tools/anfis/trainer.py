@@ -658,7 +658,7 @@ def cv_of(candidate: Candidate, data: Dataset, folds: int, epochs: int, seed: in
     """Both CV estimates of one set-up on a data set, one score per LM iteration count
     (used by the tests); None if stopped."""
     random, grouped = make_folds(data.x, list(data.inputs), folds, seed)
-    extra = extrapolation_folds(data.x, list(data.inputs), seed) if grouped else []
+    extra = extrapolation_folds(data.x, list(data.inputs), seed) if grouped and optimiser == "lm" else []
     return cross_validate(candidate, data.x, data.y, random, grouped, epochs, seed, optimiser,
                           extrapolation=extra)
 
