@@ -316,10 +316,20 @@ def metrics_markdown(outcome: TrainOutcome) -> str:
     if outcome.notes:
         lines += ["", *[f"- note: {n}" for n in outcome.notes]]
     if len(outcome.scores) > 1:
-        lines += ["", f"## Set-ups by {m.get('selected_by') or 'CV'} error (best first, top 15 "
-                  f"of {len(outcome.scores)} scores of {m.get('setups', '-')} set-ups)", "",
-                  *head]
-        lines += [row(s) for s in outcome.scores[:15]]
+        # one row per set-up, at its best LM iteration count: a set-up's later counts
+        # repeat it (and their last digits move with the BLAS kernel, which a summary
+        # compared across machines must not show)
+        best: list[Any] = []
+        seen: set[Any] = set()
+        for s in outcome.scores:
+            key = s.candidate.with_iterations(0)
+            if key not in seen:
+                seen.add(key)
+                best.append(s)
+        lines += ["", f"## Set-ups by {m.get('selected_by') or 'CV'} error (best first, each at "
+                  f"its best LM iteration count, top 15 of {len(best)} set-ups; "
+                  f"{len(outcome.scores)} scores)", "", *head]
+        lines += [row(s) for s in best[:15]]
     lines += ["", "Plots: rmse_per_epoch.png, mfs_*.png, surface_*.png, predicted_vs_actual.png", ""]
     return "\n".join(lines)
 
