@@ -509,7 +509,7 @@ def safe_margin(est: Estimate, levels_n: tuple[float, ...] | None = None,
     highest base PRI)."""
     from bisect import bisect_left
 
-    from guidelube.core import source  # the config's defaults, without the config models
+    from guidelube import source  # the config's defaults, without the config models
 
     bounds = levels_n if levels_n is not None else source.FRICTION_LEVELS_N
     pri = base_pri_s if base_pri_s is not None else source.BASE_PRI_S
