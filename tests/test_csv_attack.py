@@ -47,3 +47,20 @@ def test_lines_that_end_in_cr_alone_are_named_so_not_with_the_csv_module_s_advic
     assert code == 2 and out == ""
     assert one_line_refusal(err) == (f"guidelube: {path}: line 1: a line that ends in CR "
                                      "alone (lines must end in LF or CR LF)")
+
+
+def test_a_missing_column_message_escapes_control_characters_and_stays_short(tmp_path,
+                                                                              capsys):
+    # the header's names were printed as they are: a terminal escape reached the terminal,
+    # a NUL and a second BOM were invisible, and 100,000 names made a 600 kB "line"
+    path = tmp_path / "odd.csv"
+    path.write_bytes(b"\xef\xbb\xbf\xef\xbb\xbfspeed_rpm,\x1b[31mred,nul\x00,"
+                     + b",".join(b"c%d" % i for i in range(100_000)) + b"\n1,2,3\n")
+    code, out, err = cli(capsys, "fis", "eval", str(FRICTION_MODEL), "--data", str(path))
+    line = one_line_refusal(err)
+    assert code == 2 and out == ""
+    assert "\x1b" not in err and "\x00" not in err and "\ufeff" not in err
+    assert line.startswith(f"guidelube: {path}: missing column speed_rpm, doc_mm, "
+                           "feed_mm_rev (the header has '\\ufeffspeed_rpm', '\\x1b[31mred', "
+                           "'nul\\x00', c0, ")
+    assert line.endswith(", c16, ... (100003 in all))") and len(line) < 400

@@ -80,6 +80,15 @@ class _BoundedLines:
             raise DataFileError(f"{self._path}: line {self.count}: not UTF-8 text") from None
 
 
+def _names(header: list[str], most: int = 20) -> str:
+    """The header's names for a message: a name with a control character (a NUL, a BOM
+    left over, a terminal escape) in quotes with it escaped, and at most `most` of them (a
+    header of 100,000 names was a message of a megabyte)."""
+    shown = [h if h.isprintable() else repr(h) for h in header[:most]]
+    more = f", ... ({len(header)} in all)" if len(header) > most else ""
+    return ", ".join(shown) + more
+
+
 def parse_value(path: Path, line: int, column: str, raw: str) -> float:
     """One table value as a float: finite and at most MAX_ABS_VALUE in magnitude."""
     text = raw.strip()
@@ -161,7 +170,8 @@ class NumericTable:
         absent = [c for c in self.columns if c not in seen]
         if absent:
             raise DataFileError(
-                f"{path}: missing column {', '.join(absent)} (the header has {', '.join(header)})"
+                f"{path}: missing column {', '.join(absent)} (the header has "
+                f"{_names(header)})"
             )
         return header
 
