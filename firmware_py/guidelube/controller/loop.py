@@ -102,7 +102,8 @@ class Controller:
         self.commands = commands or CommandQueue()
         self.notifier = notifier or SdNotifier({})
         self.config_dir = config_dir
-        self.model_rollout = (ModelRollout(rollout, store, clock, config.models, config_dir)
+        self.model_rollout = (ModelRollout(rollout, store, clock, config.models, config_dir,
+                                           config.control.friction_levels_n)
                               if rollout is not None else None)
         self.sig = sig = config.controller.signals
         pump = config.pump

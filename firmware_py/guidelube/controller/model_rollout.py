@@ -22,12 +22,15 @@ SLOTS = ("friction_z", "current_z", "friction_x", "current_x")
 
 class ModelRollout:
     def __init__(self, rollout: Any, store: StateStore, clock: Clock, models: ModelsConfig,
-                 config_dir: Path | None) -> None:
+                 config_dir: Path | None,
+                 friction_levels_n: tuple[float, ...] | None = None) -> None:
         self.rollout = rollout  # guidelube.rollout.Rollout
         self.store = store
         self.clock = clock
         self.models_cfg = models
         self.config_dir = config_dir
+        # the configured levels a rolled-out friction model must span (fis.plausible)
+        self.friction_levels_n = friction_levels_n
 
     def command(self, name: str, args: dict[str, Any]) -> tuple[dict[str, Any], ModelSet | None]:
         """Run fis-update / fis-rollback: (the result, the models to swap in or None)."""
@@ -69,7 +72,8 @@ class ModelRollout:
             f = self.rollout.active_file(slot)
             if f is not None:
                 overrides[slot] = f
-        models = ModelSet.load(self.models_cfg, self.config_dir, overrides)
+        models = ModelSet.load(self.models_cfg, self.config_dir, overrides,
+                               friction_levels_n=self.friction_levels_n)
         now = self.clock.time()
         for slot, v in models.versions().items():
             if "identity" in v:
