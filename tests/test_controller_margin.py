@@ -156,3 +156,40 @@ def test_a_job_outside_the_training_domain_is_warned_about_as_such(rig, tmp_path
     s, d, f = LEVELS[1]
     reply = r.ctl.handle_command("job", {"speed_rpm": s, "doc_mm": d, "feed_mm_rev": f})
     assert reply["warnings"] == []
+
+
+def test_a_sustained_run_of_r_pinned_at_one_raises_model_drift_and_export_marks_it(rig, tmp_path):
+    # level 2 of the source: IM 1.78 A at I_dry 1.55 A, R pinned at 1, cut after cut
+    r = rig(_friction_with(tmp_path), control={"friction_margin": 2.0},
+            supervision={"model_drift_cuts": 5})
+    r.job(2)
+    r.run_for(12 * 340)
+    cuts = r.store.cuts()
+    assert len(cuts) >= 5
+    active = {a["code"]: a for a in r.store.active_alarms()}
+    assert "model_drift" in active
+    details = active["model_drift"]["details"]
+    assert details["ratio_pinned"] >= 5 and details["outside_domain"] == 0
+    assert details["run_started_at"] == cuts[0]["started_at"]
+    assert details["conditions"]["speed_rpm"] == [LEVELS[1][0], LEVELS[1][0]]
+    assert "with IM >= I_dry (R pinned at 1)" in active["model_drift"]["message"]
+    # the oil is still the control law's: the warning changes no decision
+    assert r.completed()[-1]["level"] == 2
+
+
+def test_cuts_with_oil_on_the_guideway_raise_no_model_drift(rig, tmp_path):
+    # level 4: IM 2.58 A at I_dry 2.62 A (R 0.98), inside the model's grid
+    r = rig(_friction_with(tmp_path), control={"friction_margin": 2.0},
+            supervision={"model_drift_cuts": 5})
+    r.job(4)
+    r.run_for(12 * 340)
+    assert len(r.store.cuts()) >= 5
+    assert "model_drift" not in {a["code"] for a in r.store.active_alarms()}
+
+
+def test_model_drift_is_not_watched_by_default(rig, tmp_path):
+    r = rig(_friction_with(tmp_path), control={"friction_margin": 2.0})
+    r.job(2)
+    r.run_for(12 * 340)
+    assert len(r.store.cuts()) >= 5
+    assert "model_drift" not in {a["code"] for a in r.store.active_alarms()}

@@ -71,6 +71,10 @@ class SupervisionConfig(Section):
     extrapolation_margin: float = Field(0.1, ge=0, le=10)
     """How far outside a model's trained input range a condition may be (fraction of the
     range) before the prediction is not trusted."""
+    model_drift_cuts: int = Field(0, ge=0, le=10_000)
+    """Cuts in a row outside the friction model's domain or with IM >= I_dry (R pinned at
+    1) that raise the `model_drift` warning (decisions unchanged); as many ordinary cuts
+    clear it (at most 3). 0, the default: not watched."""
     over_temperature_c: float | None = Field(
         45.0, gt=-50, le=200, description="Tcr: a guideway above it gets the highest level, °C"
     )

@@ -42,6 +42,7 @@ from guidelube.controller.decider import (
     DecisionContext,
     DecisionRecord,
 )
+from guidelube.controller.drift import DriftWatch
 from guidelube.controller.model_rollout import ModelRollout
 from guidelube.controller.models import ModelSet
 from guidelube.controller.observation import MachineObserver
@@ -98,6 +99,8 @@ class Controller:
         self.clock = clock
         self.store = store
         self.models = models
+        self.drift = DriftWatch(store, config.supervision.extrapolation_margin,
+                                config.supervision.model_drift_cuts)
         self.link = link
         self.commands = commands or CommandQueue()
         self.notifier = notifier or SdNotifier({})
@@ -358,6 +361,8 @@ class Controller:
                      if (v := self.signals.value(n)) is not None}
             self.recorder.cut(seen.window, cond, temps, mode=self.mode,
                               last_lube_at=self.idle.last_lube_at)
+            self.drift.on_cut(now, seen.window, cond, self.models,
+                              self.recorder.wall(seen.window.started_at))
         poll = self._make_poll(now)
         for rule in self.supervisors.rules:
             rule.poll(poll, self)
