@@ -80,7 +80,7 @@ def box(tmp_path: Path):
     sim.start()
     port = free_port()
     data = sim_controller_data(
-        tmp_path, sim.port, control={"pause_s": 20.0, "ordinary_off_s": 20.0},
+        tmp_path, sim.port, control={"pause_s": 120.0, "ordinary_off_s": 120.0},
         pump={"min_off_s": 0.0}, controller={"poll_period_s": 0.5},
         scada={"modbus_listen": f"127.0.0.1:{port}"})
     cfg = tmp_path / "box.toml"

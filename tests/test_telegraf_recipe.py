@@ -116,7 +116,8 @@ def captured(tmp_path_factory: pytest.TempPathFactory) -> list[Any]:
         r.store.raise_alarm("low_level", "low oil level", r.clock.time())
         n = len(r.store.cycles(limit=1000))
         sub.wait_for(lambda ms: len([m for m in ms if m.topic.endswith("event/lube")]) >= n - 1
-                     and any(m.topic.endswith("event/alarm") for m in ms)
+                     and any(m.topic.endswith("event/alarm") and m.json()["code"] == "low_level"
+                             for m in ms)
                      and any(m.topic.endswith("/telemetry") for m in ms))
     finally:
         r.close()
@@ -145,7 +146,8 @@ def test_captured_payloads_become_the_documented_metrics(captured: list[Any]) ->
     assert sum(x["fields"]["oil_ml"] for x in lube) == pytest.approx(total, rel=1e-12)
     assert all(x["time"] == pytest.approx(e["time"]) for x, e in zip(lube, published, strict=True))
     assert all(x["fields"]["mode"] in ("smart", "ordinary", "shadow") for x in lube)
-    alarm = by_name["guidelube_event_alarm"][0]
+    alarm = next(a for a in by_name["guidelube_event_alarm"]
+                 if a["fields"]["code"] == "low_level")
     assert alarm["fields"]["code"] == "low_level" and alarm["fields"]["state"] == "raised"
     telemetry = by_name["guidelube_telemetry"]
     assert all(x["time"] is not None and "signals_z_current" in x["fields"] or

@@ -180,10 +180,10 @@ def discovery_messages(
     # shadow mode: how much less oil smart mode would have pumped (unknown until a shadow
     # cycle is recorded: the state carries no `shadow` before)
     add("sensor", "shadow_saving", "Shadow saving (smart would have pumped less)",
-        state_topic, "{{ value_json.shadow.saving_pct if value_json.shadow else none }}",
+        state_topic, "{{ (value_json.shadow | default({}, true)).saving_pct | default(none) }}",
         unit_of_measurement="%", state_class="measurement", icon="mdi:oil",
         json_attributes_topic=state_topic,
-        json_attributes_template="{{ (value_json.shadow or {}) | tojson }}")
+        json_attributes_template="{{ value_json.shadow | default({}, true) | tojson }}")
     add("sensor", "mode", "Mode", state_topic, _field("mode"), icon="mdi:cog")
     add("sensor", "effective_mode", "Effective mode", state_topic,
         _field("effective_mode"), icon="mdi:cog-outline")
