@@ -94,6 +94,7 @@ class ModuleWatchdog:
         self.trigger_value = 0  # the last value written to the trigger register
         self.was_armed = False
         self.found_expired = False  # arm() found it run out (a previous run's stop)
+        self.foreign_trigger = ""  # why another master feeds it (see _foreign_trigger)
         self.status: WatchdogStatus | None = None
 
     @property
@@ -115,8 +116,11 @@ class ModuleWatchdog:
         assert spec.timeout_address is not None and spec.timeout_unit_s is not None
         if timeout_s is not None:
             self.timeout_s = timeout_s
-        units = min(max(1, math.ceil(self.timeout_s / spec.timeout_unit_s - 1e-9)),
+        # rounded down: the module never waits longer than watchdog_timeout_s (which config
+        # check keeps <= max_on_s); one unit at the least
+        units = min(max(1, math.floor(self.timeout_s / spec.timeout_unit_s + 1e-9)),
                     spec.timeout_max)
+        self.foreign_trigger = ""
         with self.bus.lock:
             if not self.bus.connect(force=True):
                 problem, already = f"bus {self.bus.name} not connected", False
@@ -242,6 +246,9 @@ class ModuleWatchdog:
         if isinstance(got, str):
             return self._set(now, "unknown", got)
         if got == spec.status_active_value:
+            foreign = self._foreign_trigger(spec)
+            if foreign:
+                return self._set(now, "not_armed", foreign)
             return self._set(now, "armed", f"status register {spec.status_address} reads {got}")
         if spec.status_expired_value is not None and got == spec.status_expired_value:
             problem = self.recover()
@@ -257,6 +264,27 @@ class ModuleWatchdog:
                 return self._set(now, "armed", "found stopped (module restart?); armed again")
             return self._set(now, "not_armed", f"found stopped; arming again: {report.detail}")
         return self._set(now, "unknown", f"status register {spec.status_address} reads {got}")
+
+    def _foreign_trigger(self, spec: WatchdogSpec) -> str:
+        """Why the running watchdog is not the box's alone, or ''. Between two feeds the
+        trigger register holds the box's last value (or the next one, when a feed's reply
+        was lost); anything else was written by another master, whose writes would keep the
+        watchdog alive after the box dies. Once seen it stays so until arm() runs again."""
+        if self.foreign_trigger or spec.trigger_address is None:
+            return self.foreign_trigger
+        with self.bus.lock:
+            held = self._read(spec.trigger_address)
+        if isinstance(held, str) or held is None:
+            return ""
+        if held == _next_trigger(self.trigger_value):
+            self.trigger_value = held  # a feed the coupler took whose reply was lost
+        elif held != self.trigger_value:
+            self.foreign_trigger = (
+                f"another Modbus master writes the trigger register {spec.trigger_address} "
+                f"(it reads {held}, the box wrote {self.trigger_value}): its writes keep the "
+                "watchdog alive after the box dies; no other master may write to this module")
+            log.error("device %s: %s", self.device, self.foreign_trigger)
+        return self.foreign_trigger
 
     def recover(self) -> str:
         """Restart a watchdog that has run out (0x1007 = 1, then a new trigger value): the
