@@ -278,3 +278,18 @@ def test_the_controller_decides_with_the_cncs_speed_and_feed_and_falls_back_with
         _stop(bridge)
         box.stop()
         server.stop()
+
+
+def test_the_commissioning_page_shows_the_cnc_link_and_why_it_is_unknown() -> None:
+    from guidelube.hmi import pages
+
+    snap = {"time": 1.0, "signals": {}, "relay": {}, "phase": "idle",
+            "cnc": {"speed_rpm": 625.0, "feed_mm_rev": 0.2, "doc_mm": 1.5, "program": "O1234",
+                    "cutting": True, "spindle_stopped": False, "problem": None}}
+    good = pages.io_fragment(snap)
+    assert "CNC link: good" in good and "625 rpm" in good and "O1234" in good
+    snap["cnc"] = {"problem": "CNC bridge stale (12 s since its last sample)"}
+    bad = pages.io_fragment(snap)
+    assert "CNC link: unknown" in bad and "stale" in bad
+    snap["cnc"] = None
+    assert "CNC link" not in pages.io_fragment(snap)  # another source: no CNC strip

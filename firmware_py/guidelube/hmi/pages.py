@@ -506,6 +506,22 @@ def actions_body(snap: Mapping[str, Any] | None, alarms: list[dict[str, Any]], c
     )
 
 
+def _cnc_strip(cnc: Mapping[str, Any] | None) -> str:
+    """The CNC link ([cutting] source = "cnc"): what the bridge read, or why it is unknown."""
+    if not cnc:
+        return ""
+    if cnc.get("problem"):
+        return (f'<div class=strip id=cnc-link>{_pill("CNC link: unknown", "bad")}'
+                f'<span class=muted>{e(cnc.get("problem"))} (ordinary mode until it is '
+                "back; guidelube cnc --check)</span></div>")
+    speed = "stopped" if cnc.get("spindle_stopped") else num(cnc.get("speed_rpm"), 0, "rpm")
+    return (f'<div class=strip id=cnc-link>{_pill("CNC link: good", "on")}'
+            f'{_pill("S " + speed)}{_pill("f " + num(cnc.get("feed_mm_rev"), 3, "mm/rev"))}'
+            f'{_pill("program " + str(cnc.get("program") or "-"))}'
+            f'{_pill("DOC " + (num(cnc.get("doc_mm"), 2, "mm") if cnc.get("doc_mm") else "from job/config"))}'
+            "</div>")
+
+
 def io_fragment(snap: Mapping[str, Any] | None) -> str:
     if snap is None:
         return '<p class=muted>The controller is starting: no poll yet.</p>'
@@ -520,6 +536,7 @@ def io_fragment(snap: Mapping[str, Any] | None) -> str:
         for name, sig in (snap.get("signals") or {}).items())
     relay = snap.get("relay") or {}
     return (
+        _cnc_strip(snap.get("cnc")) +
         f'<div class=strip>{_pill("pump ON" if snap.get("pump_on") else "pump OFF", "on" if snap.get("pump_on") else "", "pump")}'
         f'{_pill("relay confirmed" if relay.get("confirmed") else "relay NOT confirmed", "" if relay.get("confirmed") else "bad")}'
         f'{_pill("phase " + str(snap.get("phase")), "")}</div>'

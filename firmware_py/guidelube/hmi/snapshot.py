@@ -63,6 +63,18 @@ def models_doc(models: Any) -> dict[str, Any]:
             for slot, v in models.versions().items()}
 
 
+def _cnc_doc(ctl: Any) -> dict[str, Any] | None:
+    """The CNC bridge's link as the controller judged it this tick ([cutting] source cnc)."""
+    if ctl.cfg.cutting.source != "cnc":
+        return None
+    view = getattr(getattr(ctl, "observer", None), "cnc", None)
+    if view is None:
+        return {"problem": "not read yet"}
+    return {"speed_rpm": _num(view.speed_rpm), "feed_mm_rev": _num(view.feed_mm_rev),
+            "doc_mm": _num(view.doc_mm), "program": view.program, "cutting": view.cutting,
+            "spindle_stopped": view.spindle_stopped, "problem": view.problem}
+
+
 def build_snapshot(ctl: Any, roles: Mapping[str, str] | None = None,
                    models: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The Now data, read from the controller in its own thread (between two ticks).
@@ -115,6 +127,7 @@ def build_snapshot(ctl: Any, roles: Mapping[str, str] | None = None,
         "cutting": bool(ctl.cutting.cutting),
         "conditions": dict(view.get("conditions") or {}),
         "conditions_source": cfg.cutting.source,
+        "cnc": _cnc_doc(ctl),
         "job": {**ctl.job, **ctl.job_label} if ctl.job else None,
         "decision": decision,
         "f_dry_n": _num(view.get("f_dry_n")),
