@@ -99,3 +99,26 @@ def test_the_coupler_time_never_exceeds_the_configured_watchdog_timeout(
         set_s = sim.state()["watchdogs"]["node"]["timeout_s"]
         assert set_s <= timeout_s + 1e-9, (set_s, timeout_s)
         assert set_s > timeout_s - 0.1 - 1e-9, (set_s, timeout_s)
+
+
+def test_two_boxes_on_one_coupler_each_see_the_other_feeding_its_watchdog(
+    node: tuple[SimServer, ConditionedIO], clock: SimulatedClock
+) -> None:
+    # a second `guidelube run` with another state dir (the single-instance lock is per state
+    # dir) against the same coupler: each one's trigger writes feed the watchdog for the other
+    sim, first = node
+    second = open_inputs(IoConfig.model_validate(_io(sim.port, 5.0)), clock)
+    second.open()
+    try:
+        first.arm_watchdog()
+        second.arm_watchdog()
+        for _ in range(3):
+            clock.advance(1.0)
+            first.read_all(force=True)
+            clock.advance(1.0)
+            second.read_all(force=True)
+        assert not first.watchdog_status()["node"].armed, first.watchdog_status()["node"]
+        assert not second.watchdog_status()["node"].armed, second.watchdog_status()["node"]
+        assert "another Modbus master" in first.watchdog_status()["node"].detail
+    finally:
+        second.close()

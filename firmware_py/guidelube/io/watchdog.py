@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -38,6 +39,8 @@ log = logging.getLogger("guidelube.io")
 # WD_FCM_1_16 with only bit 5 set: function 6 (write single register), the box's trigger
 # writes, retriggers; reads by any master (functions 1-4) and coil writes (5) do not
 FEED_MASK = 1 << (6 - 1)
+
+_RNG = random.SystemRandom()
 
 WatchdogState = Literal["armed", "expired", "not_armed", "vendor_set", "unknown"]
 
@@ -95,6 +98,7 @@ class ModuleWatchdog:
         self.was_armed = False
         self.found_expired = False  # arm() found it run out (a previous run's stop)
         self.foreign_trigger = ""  # why another master feeds it (see _foreign_trigger)
+        self._unconfirmed: int | None = None  # a failed feed's value (see _foreign_trigger)
         self.status: WatchdogStatus | None = None
 
     @property
@@ -202,13 +206,20 @@ class ModuleWatchdog:
         held = self._read(address)
         if isinstance(held, str):
             return held
-        value = _next_trigger(max(self.trigger_value, held or 0))
+        if self.trigger_value == 0:
+            # this process's first trigger: a random start, so that a second box on the
+            # same module (which must not be) writes another sequence and each one sees
+            # the other's values in the register
+            value = _next_trigger(_RNG.randrange(0xFFFF))
+        else:
+            value = _next_trigger(max(self.trigger_value, held or 0))
         if value == held:
             value = _next_trigger(value)
         problem = self._write(address, value, verify=False)
         if problem:
             return f"trigger register {address}: {problem}"
         self.trigger_value = value
+        self._unconfirmed = None
         return ""
 
     # ---------------------------------------------------------------- running
@@ -224,6 +235,7 @@ class ModuleWatchdog:
             problem = self._write(spec.trigger_address, value, verify=False)
         if not problem:
             self.trigger_value = value
+        self._unconfirmed = value if problem else None
         return problem
 
     def check(self, now: float) -> WatchdogStatus:
@@ -267,16 +279,17 @@ class ModuleWatchdog:
 
     def _foreign_trigger(self, spec: WatchdogSpec) -> str:
         """Why the running watchdog is not the box's alone, or ''. Between two feeds the
-        trigger register holds the box's last value (or the next one, when a feed's reply
-        was lost); anything else was written by another master, whose writes would keep the
-        watchdog alive after the box dies. Once seen it stays so until arm() runs again."""
+        trigger register holds the box's last value (or the one of a feed that failed:
+        its reply may have been lost after the coupler took it); anything else (a second
+        box, whose sequence starts elsewhere) was written by another master, whose writes
+        would keep the watchdog alive after the box dies. Once seen it stays so until arm() runs again."""
         if self.foreign_trigger or spec.trigger_address is None:
             return self.foreign_trigger
         with self.bus.lock:
             held = self._read(spec.trigger_address)
         if isinstance(held, str) or held is None:
             return ""
-        if held == _next_trigger(self.trigger_value):
+        if self._unconfirmed is not None and held == self._unconfirmed:
             self.trigger_value = held  # a feed the coupler took whose reply was lost
         elif held != self.trigger_value:
             self.foreign_trigger = (
