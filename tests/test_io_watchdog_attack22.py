@@ -122,3 +122,29 @@ def test_two_boxes_on_one_coupler_each_see_the_other_feeding_its_watchdog(
         assert "another Modbus master" in first.watchdog_status()["node"].detail
     finally:
         second.close()
+
+
+def test_a_coupler_that_keeps_the_socket_but_stops_answering_is_not_called_armed(
+    clock: SimulatedClock,
+) -> None:
+    # half-open: the connection stays, replies stop coming (slower than the bus time-out):
+    # the box cannot see the watchdog, and must not report the last line as holding
+    with SimServer(IoConfig.model_validate(_io(5020, 5.0)), clock=clock) as sim:
+        assert sim.port is not None
+        cfg = _io(sim.port, 5.0)
+        cfg["devices"]["node"].update(timeout_s=0.3, retries=0)
+        io = open_inputs(IoConfig.model_validate(cfg), clock)
+        io.open()
+        try:
+            io.arm_watchdog()
+            assert io.write_coil("pump_relay", True).ok
+            io.read_all(force=True)
+            assert io.watchdog_status()["node"].armed
+            sim.inject("slow-replies:node:3.0")
+            clock.advance(1.0)
+            io.read_all(force=True)
+            status = io.watchdog_status()["node"]
+            assert not status.armed, status
+            assert status.state == "unknown" and "register" in status.detail, status
+        finally:
+            io.close()
