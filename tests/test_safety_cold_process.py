@@ -44,3 +44,110 @@ def test_a_state_file_deleted_while_running_drives_the_alarm_output(tmp_path, or
     assert rc == 0, err[-2000:]
     assert "Traceback" not in err
     assert "storage_error" in err, err[-2000:]
+
+
+SLOW = 5.0  # a restart's process start is seconds of wall time under load
+
+
+def _recorded(db) -> tuple[float, float]:
+    from safety_process_support import db_rows
+
+    rows = db_rows(db, "SELECT COALESCE(SUM(on_s), 0), COALESCE(SUM(oil_ml), 0) FROM cycles "
+                   "WHERE status != 'pumping'")
+    return float(rows[0][0]), float(rows[0][1])
+
+
+@pytest.mark.xfail(reason="open: a pump phase resumed after a SIGKILL keeps the cycle's own "
+                   "count (the plan), not the oil the pump delivered: the killed process's "
+                   "confirmed ON time is not stored, and the module's watchdog tail after "
+                   "the kill is unknown to both processes", strict=False)
+def test_a_restart_in_the_middle_of_a_pump_phase_records_what_the_pump_delivered(
+        tmp_path, origin):
+    """SIGKILL with the relay ON, then a restart on the same state: the recorded ON time
+    and oil over both runs are the simulated pump's (within a poll a phase, plus the
+    watchdog's tail after the kill), never the plan counted twice nor a phase lost."""
+    db = tmp_path / "state.db"
+    sim = Sim(origin, speed=SLOW)
+    run = None
+    try:
+        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
+                                                           "mode": "ordinary"},
+                           control={"ordinary_on_s": 20.0, "ordinary_off_s": 40.0},
+                           pump={"min_off_s": 5.0},
+                           io={"devices": {"pump": {"watchdog_timeout_s": 5.0}}})
+        run = Run(cfg, origin, speed=SLOW)
+        wait_for(sim, lambda s: s["values"]["pump_relay"], machine_s=300.0, run=run)
+        wait_machine(sim, 6.0)
+        run.proc.kill()
+        run.proc.communicate(timeout=30)
+        run = Run(cfg, origin, speed=SLOW)
+        # two more whole cycles after the restart
+        st0 = sim.state()
+        wait_for(sim, lambda s: s["pump_starts"] >= st0["pump_starts"] + 2
+                 and not s["values"]["pump_relay"], machine_s=400.0, run=run, wall_cap_s=240)
+        wait_machine(sim, 5.0)
+        rc, err = run.stop()
+        run = None
+        st = sim.state()
+    finally:
+        if run is not None:
+            run.stop()
+        sim.stop()
+    assert rc == 0, err[-2000:]
+    on_s, oil = _recorded(db)
+    pumped_s, drained = st["pump_on_time_s"], st["oil_drained_ml"]
+    starts = st["pump_starts"]
+    # the relay is switched at polls (1 s) and the killed run's tail is the watchdog's 5 s
+    slack_s = 2.0 * starts + 5.0
+    assert on_s <= pumped_s + 2.0 * starts, (on_s, pumped_s, starts)  # nothing not delivered
+    assert on_s >= pumped_s - slack_s, (on_s, pumped_s, starts)  # no phase lost
+    assert oil <= drained * 1.02 + 2.0 * starts * 1.8, (oil, drained)
+
+
+def test_a_controller_stopped_mid_pump_records_only_the_oil_until_the_watchdog_dropped(
+        tmp_path, origin):
+    """SIGSTOP with the relay ON (a stalled process, a swapping box), SIGCONT long after the
+    module watchdog dropped the relay: the phase is recorded with the relay's ON time (the
+    plan's 20 s would be oil that never came) and alarmed."""
+    import os
+    import signal
+
+    db = tmp_path / "state.db"
+    sim = Sim(origin, speed=SLOW)
+    run = None
+    try:
+        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
+                                                           "mode": "ordinary"},
+                           control={"ordinary_on_s": 20.0, "ordinary_off_s": 300.0},
+                           pump={"min_off_s": 5.0},
+                           io={"devices": {"pump": {"watchdog_timeout_s": 5.0}}})
+        run = Run(cfg, origin, speed=SLOW)
+        wait_for(sim, lambda s: s["values"]["pump_relay"], machine_s=300.0, run=run)
+        wait_machine(sim, 3.0)
+        os.kill(run.proc.pid, signal.SIGSTOP)
+        try:
+            st = wait_machine(sim, 40.0)
+        finally:
+            os.kill(run.proc.pid, signal.SIGCONT)
+        assert st["values"]["pump_relay"] is False, "the watchdog did not drop the relay"
+        wait_machine(sim, 20.0)
+        rc, err = run.stop()
+        run = None
+        st = sim.state()
+    finally:
+        if run is not None:
+            run.stop()
+        sim.stop()
+    assert rc == 0, err[-2000:]
+    from safety_process_support import db_rows
+
+    on_s, oil = _recorded(db)
+    pumped_s = st["pump_on_time_s"]
+    assert st["pump_starts"] == 1, st
+    # recorded: up to the last poll that read the relay ON (about 3 s), never the plan's
+    # 20 s; the pump ran those and the watchdog's 5 s
+    assert 1.0 <= on_s <= pumped_s + 1.0, (on_s, pumped_s)
+    status = db_rows(db, "SELECT status FROM cycles ORDER BY cycle_no")
+    assert status == [("aborted",)], status
+    codes = {r[0] for r in db_rows(db, "SELECT code FROM alarms")}
+    assert "pump_shortened" in codes, codes

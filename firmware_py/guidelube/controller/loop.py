@@ -53,6 +53,7 @@ from guidelube.controller.safety import (
     SENSOR_CURRENT,
     WATCHDOG_ALARM,
     judge_currents,
+    judge_delivery,
     judge_watchdogs,
     unjudged_restored,
 )
@@ -65,7 +66,7 @@ from guidelube.controller.supervisors import (
     PressureSupervisor,
     build_supervisors,
 )
-from guidelube.core.control_law import ordinary_decision
+from guidelube.core.control_law import oil_ml, ordinary_decision
 from guidelube.core.cycle import CycleState, LubricationCycle, Phase, Transition
 from guidelube.errors import InputError
 from guidelube.signals import Reading, SignalView
@@ -142,6 +143,8 @@ class Controller:
         self._skip_reason = ""
         self._deferred: list[Callable[[], None]] = []
         self._trips_seen = 0  # relay guard cuts at max_on_s already alarmed
+        # (cycle_no, the guard's delivered_s) when that cycle's pump phase started here
+        self._ledger_at: tuple[int, float] | None = None
         self._restored_alarms: set[str] = set()  # active at start, not yet judged again
         # polls before a restored alarm no rule raised again is cleared: the slowest
         # per-poll rule (the low-level switch's debounce) has judged by then
@@ -273,6 +276,9 @@ class Controller:
             self.readings, now=now, mono=tick_mono,
             stale_after_s=self.cfg.supervision.stale_after_s), now)
         self._check_watchdogs(now)
+        # this poll's read-back of the relay reaches the delivery ledger before the cycle
+        # can end a phase: a relay the module dropped while the loop stalled is not oil
+        self.pump.observe(self.signals)
         self._observe(now)
         for cmd in self.commands.drain():
             run_command(self, cmd)  # never raises: a failing command is an error reply
@@ -458,15 +464,38 @@ class Controller:
             else:
                 between = None
             if t.kind == "cycle_started" and t.decision is not None:
+                self._ledger_at = (t.cycle_no, self.relay.delivered_s())
                 self.recorder.begin(t, record or DecisionRecord(t.decision),
                                     run_mode=self.mode, cycle_state=self._state_dict())
                 poll = self._make_poll(now)
                 for rule in self.supervisors.rules:
                     rule.pump_started(poll, self)
             elif t.kind in ("cycle_completed", "cycle_aborted"):
-                self._end_cycle(t, now, between)
+                self._end_cycle(self._delivered(t, now), now, between)
             elif t.kind != "skipped":
                 self.save_state()
+
+    def _delivered(self, t: Transition, now: float) -> Transition:
+        """Oil is what the relay did (controller/safety.py): the phase's ON time and oil
+        are the relay guard's confirmed ON time since the phase started in this process,
+        when that is less than the cycle's own count by more than a poll (the module
+        dropped the relay while the loop stalled, the guard refused or cut it): recorded
+        `aborted` with the true figure, alarmed, and the pause after it shortened. A phase
+        resumed after a restart began in another process; its count stays the cycle's."""
+        start = self._ledger_at
+        if start is None or start[0] != t.cycle_no or t.decision is None:
+            return t
+        delivered = self.relay.delivered_s() - start[1]
+        v = judge_delivery(t.on_s, delivered, pause_s=t.decision.pause_s,
+                           min_off_s=self.cfg.pump.min_off_s,
+                           tolerance_s=self.cfg.controller.poll_period_s)
+        if v.alarm is None:
+            return t
+        self.store.raise_alarm(v.alarm, v.message, now)
+        self.cycle.shorten_pause(v.pause_s)
+        return replace(t, kind="cycle_aborted", on_s=v.on_s,
+                       oil_ml=oil_ml(v.on_s, self.cfg.control.pump_flow_ml_min),
+                       detail=t.detail or v.message)
 
     def _end_cycle(self, t: Transition, now: float, between: CycleState | None = None) -> None:
         self.recorder.end(t, run_mode=self.mode, cycle_state=self._state_dict(between))

@@ -61,6 +61,22 @@ class PumpDriver:
         on = self.relay.request(want)
         return on, want and not on and self.relay.status.tripped
 
+    def observe(self, view: SignalView) -> None:
+        """A poll's read-back of the relay, taken after the current ON was written, to the
+        guard's delivery ledger (RelayGuard.observed) before the cycle may end the phase:
+        read OFF, or not readable (a module whose watchdog ran out while the loop stalled
+        answers with an exception), the period ends at the last poll that read it ON."""
+        st = self.relay.status
+        seen = view.reading(self.signal)
+        if seen is None or st.on_since is None:
+            return
+        if seen.mono is None or seen.mono <= st.on_since:
+            return
+        if seen.quality is Quality.good:
+            self.relay.observed(bool(seen.value), seen.mono)
+        else:
+            self.relay.observed(None, seen.mono)
+
     def supervise(self, want: bool, on: bool, view: SignalView, alarms: Alarms,
                   now: float) -> None:
         """After a request: a relay dropped during a pump phase is written again, and a

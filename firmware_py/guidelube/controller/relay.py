@@ -83,6 +83,9 @@ class RelayGuard:
         self._delivered_s = 0.0
         self._on_confirmed_at: float | None = None
         self._seen_on_at: float | None = None
+        # a poll could not read the relay during an ON period (the period was closed at
+        # the last ON read): a later read of ON opens it again from that read
+        self._unread_since: float | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> bool:
@@ -158,6 +161,7 @@ class RelayGuard:
 
     # -- the delivery ledger --------------------------------------------------------------
     def _note_on_confirmed(self, now: float) -> None:
+        self._unread_since = None
         if self._confirmed and self._on_confirmed_at is None:
             self._on_confirmed_at = self._seen_on_at = now
 
@@ -176,20 +180,30 @@ class RelayGuard:
                 open_s = max(0.0, self._clock.monotonic() - self._on_confirmed_at)
             return self._delivered_s + open_s
 
-    def observed(self, on: bool, at: float) -> None:
+    def observed(self, on: bool | None, at: float) -> None:
         """A poll's read-back of the relay at monotonic `at` (a reading taken after the
         current ON was written): ON keeps the period open; OFF while the guard has it ON
         means the module dropped it (its watchdog, a restart): the period ends at the last
         poll that read it ON (the oil after it is not counted: less oil recorded, the
-        schedule lubricates sooner, never the other way)."""
+        schedule lubricates sooner, never the other way). `on` None (the read failed) ends
+        it the same way; a later read of ON opens it again from that read."""
         with self._lock:
+            if (on and self._on_confirmed_at is None and self._unread_since is not None
+                    and at > self._unread_since and self._on and self._confirmed):
+                # read ON again after reads that failed: confirmed from this read on
+                self._on_confirmed_at = self._seen_on_at = at
+                self._unread_since = None
+                return
             if self._on_confirmed_at is None or at < self._on_confirmed_at:
                 return
             if on:
                 self._seen_on_at = max(self._seen_on_at or at, at)
             else:
+                # OFF, or not readable (None): unknown is not oil
                 end = self._seen_on_at if self._seen_on_at is not None else at
                 self._close_period(end)
+                if on is None:
+                    self._unread_since = at
 
     def reassert_on(self) -> bool:
         """Write ON again within the current ON period (its max_on_s count goes on): for a
