@@ -196,11 +196,12 @@ def _datagrams(sock: socket.socket, proc: subprocess.Popen[bytes], until, timeou
 def test_run_under_systemd_dead_bus_journal_priorities_watchdog_and_status(
     tmp_path: Path,
 ) -> None:
-    # a bus nobody answers on, a poll period (60 s) twice the watchdog's interval: the
+    # a bus nobody answers on, a poll period (20 s) far beyond the watchdog's interval: the
     # heartbeat used to come once per tick, so systemd would have killed the box
-    # (the relay module's watchdog must cover three such polls, or run refuses the config)
-    data = sim_controller_data(tmp_path, free_port(), controller={"poll_period_s": 60.0},
-                               io={"devices": {"pump": {"watchdog_timeout_s": 180.0}}})
+    # (the relay module's watchdog must cover three such polls and stay within [pump]
+    # max_on_s, or run refuses the config)
+    data = sim_controller_data(tmp_path, free_port(), controller={"poll_period_s": 20.0},
+                               io={"devices": {"pump": {"watchdog_timeout_s": 60.0}}})
     cfg = tmp_path / "box.toml"
     cfg.write_text(toml_dumps(data))
     notify = str(tmp_path / "notify.sock")
@@ -223,7 +224,7 @@ def test_run_under_systemd_dead_bus_journal_priorities_watchdog_and_status(
             sock.close()
     ready = [m for m in got if m.startswith("READY=1")]
     assert ready and "STATUS=" in ready[0]
-    assert sum(m == "WATCHDOG=1" for m in got) >= 6, got  # within one 60 s tick
+    assert sum(m == "WATCHDOG=1" for m in got) >= 6, got  # within one 20 s tick
     lines = stderr_path.read_text().splitlines()
     assert lines, "nothing logged"
     assert all(re.match(r"<[0-7]>", line) for line in lines), lines

@@ -136,7 +136,12 @@ def test_lube_events_on_the_broker_are_the_stored_cycles_in_order(rig: Any) -> N
     assert len(cycles) >= 8
     sub.wait_for(lambda ms: len([m for m in ms if m.topic.endswith("event/lube")]) >= len(cycles))
     events = [m.json() for m in sub.on("event/lube")]
-    assert [e["seq"] for e in events][: len(cycles)] == list(range(1, len(cycles) + 1))
+    # one gapless sequence over every event kind (an alarm, e.g. the in-process rig's
+    # unarmed module watchdog, takes its number too); lube events in order within it
+    seqs = sorted({m.json()["seq"] for m in sub.messages if "/event/" in m.topic})
+    assert seqs == list(range(1, len(seqs) + 1))
+    lube_seqs = [e["seq"] for e in events][: len(cycles)]
+    assert lube_seqs == sorted(lube_seqs) and len(set(lube_seqs)) == len(lube_seqs)
     lube_schema = json.loads((SCHEMAS / "event-lube.schema.json").read_text())
     for e, c in zip(events, cycles, strict=False):
         assert (e["cycle_no"], e["oil_ml"], e["mode"]) == (c["cycle_no"], c["oil_ml"], c["mode"])

@@ -176,6 +176,8 @@ def modbus_reply(sig: Any, words: list[int]) -> Any:
 
 
 def base_model() -> dict[str, Any]:
-    data = json.loads((MODELS / "friction_default.json").read_text())
+    # friction_faithful: an ANFIS grid on plain inputs (the default friction model has log
+    # inputs, which a MATLAB .fis file cannot hold; the .fis fuzzers need both formats)
+    data = json.loads((MODELS / "friction_faithful.json").read_text())
     data.pop("identity", None)
     return data

@@ -29,11 +29,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from guidelube import __version__
 from guidelube.clock import Clock
 from guidelube.config import Config
 from guidelube.config.controller import MODE_NAMES
-from guidelube.controller import reporting
 from guidelube.controller.api import CommandQueue, Link
 from guidelube.controller.command_table import COMMANDS
 from guidelube.controller.commands import run_command
@@ -43,6 +41,7 @@ from guidelube.controller.decider import (
     DecisionRecord,
 )
 from guidelube.controller.drift import DriftWatch
+from guidelube.controller.host import Reporting, SafetyChecks, SupervisorHost
 from guidelube.controller.model_rollout import ModelRollout
 from guidelube.controller.models import ModelSet
 from guidelube.controller.observation import MachineObserver
@@ -50,12 +49,7 @@ from guidelube.controller.outputs import AlarmOutput, MachineIO, Publisher, Pump
 from guidelube.controller.persistence import CyclePersistence
 from guidelube.controller.records import CycleRecorder
 from guidelube.controller.safety import (
-    SENSOR_CURRENT,
-    WATCHDOG_ALARM,
-    judge_currents,
     judge_delivery,
-    judge_watchdogs,
-    unjudged_restored,
 )
 from guidelube.controller.sdnotify import SdNotifier
 from guidelube.controller.shutdown import Shutdown
@@ -70,13 +64,13 @@ from guidelube.core.control_law import oil_ml, ordinary_decision
 from guidelube.core.cycle import CycleState, LubricationCycle, Phase, Transition
 from guidelube.errors import InputError
 from guidelube.signals import Reading, SignalView
-from guidelube.state import StateStore, local_day, reservoir_forecast
+from guidelube.state import StateStore
 
 log = logging.getLogger(__name__)
 
 
 
-class Controller:
+class Controller(SafetyChecks, SupervisorHost, Reporting):
     """The tick's orchestration, the supervisors' host (supervisors.SupervisorHost) and
     the commands' target; the work is the parts'."""
 
@@ -295,50 +289,6 @@ class Controller:
                 log.exception("tick observer failed")
 
     # -- signals ------------------------------------------------------------------------
-    def _evidence_of_work(self, view: SignalView, now: float) -> SignalView:
-        """Evidence of work beats evidence of rest (controller/safety.py): a feed-axis
-        current at zero while the spindle or the other axis works is a dead clamp, alarmed
-        as `sensor_current` at this poll; its value is then unknown for every part that
-        reads it (motion unknown: the timer; the decision falls back)."""
-        sig, sup = self.sig, self.cfg.supervision
-        roles = {"z_current": sig.z_current, "x_current": sig.x_current,
-                 "spindle_current": sig.spindle_current}
-        verdict = judge_currents(
-            {role: view.value(name) for role, name in roles.items() if name},
-            dead_a=sup.dead_current_a, feed_work_a=self.cfg.cutting.motion_current_a,
-            spindle_work_a=sup.spindle_work_a)
-        if not verdict.dead:
-            self.store.clear_alarm(SENSOR_CURRENT, now)
-            return view
-        self.store.raise_alarm(SENSOR_CURRENT, verdict.message, now)
-        values, problems = dict(view.values), dict(view.problems)
-        for role, why in verdict.dead.items():
-            values[roles[role]] = None
-            problems[roles[role]] = why
-        return replace(view, values=values, problems=problems)
-
-    def _judge_restored(self, now: float) -> None:
-        if not self._restored_alarms or self.ticks < self._judge_restored_after:
-            return
-        for code in sorted(unjudged_restored(self._restored_alarms, self.store.asserted)):
-            if self.store.clear_alarm(code, now):
-                log.info("alarm %s (active before the restart) cleared: its cause is gone",
-                         code)
-        self._restored_alarms = set()
-
-    def _check_watchdogs(self, now: float) -> None:
-        """The last line holds: every poll, each module watchdog the box arms is judged
-        from the adapter's check of it (the adapter re-arms one a module restart
-        stopped); alarmed while any is not armed."""
-        statuses = getattr(self.io, "watchdog_status", None)
-        if statuses is None:
-            return
-        problem = judge_watchdogs(statuses())
-        if problem is None:
-            self.store.clear_alarm(WATCHDOG_ALARM, now)
-        else:
-            self.store.raise_alarm(WATCHDOG_ALARM, problem, now)
-
     def conditions(self, now: float | None = None) -> dict[str, float | None]:
         """This tick's cutting conditions (decider.cutting_conditions)."""
         return self.observer.conditions(self.signals, self.job,
@@ -518,32 +468,6 @@ class Controller:
         self._apply(self.cycle.fault(self.clock.monotonic(), reason), now)
         self.relay.request(False)
 
-    def alarm(self, code: str, message: str, details: dict[str, Any] | None = None) -> bool:
-        return self.store.raise_alarm(code, message, self.clock.time(), details)
-
-    def clear(self, code: str) -> bool:
-        return self.store.clear_alarm(code, self.clock.time())
-
-    def fault(self, cause: str, reason: str) -> None:
-        self._fault(self.clock.time(), cause, reason)
-
-    def release(self, cause: str) -> None:
-        if self._fault_cause == cause:
-            self._fault_cause = None
-            self._apply(self.cycle.clear_fault(self.clock.monotonic()), self.clock.time())
-
-    def force_relay_off(self, why: str) -> None:
-        self.relay.force_off(why)
-
-    def reservoir_refilled(self) -> None:
-        self.store.reservoir_refilled(self.clock.time())
-
-    def defer(self, action: Callable[[], None]) -> None:
-        if self._applying:
-            self._deferred.append(action)
-        else:
-            action()
-
     def _drive_pump(self, now: float) -> None:
         want = self.cycle.pump_on
         on, cut = self.pump.request(want)
@@ -582,40 +506,3 @@ class Controller:
         self._drive_pump(now)
 
     # -- outside world ------------------------------------------------------------------
-    def publish_state(self) -> None:
-        self._publish_state("online")
-
-    def _publish_state(self, online: str) -> None:
-        if self.link is not None:
-            self.publisher.state(self.link, self.state_doc())
-
-    def state_doc(self) -> dict[str, Any]:
-        """What `state` says besides online/offline (guidelube.mqtt.payloads.StatePayload)."""
-        today = local_day(self.clock.time())
-        counters = self.store.counters(day_keys=[today])
-        models = reporting.model_versions(
-            self.models.versions(),
-            self.model_rollout.rollout.versions() if self.model_rollout is not None else {})
-        return reporting.state_doc(
-            software=__version__, mode=self.mode, fallback=bool(self.trust.fallback_reason),
-            models=models, alarms=sorted(self.store.active_codes()),
-            today=counters.get("day", {}).get(today, {}),
-            total=counters.get("total", {}).get("all", {}),
-            forecast=reservoir_forecast(self.store, self.clock.time(),
-                                        self.cfg.pump.reservoir_low_ml),
-            reservoir_low=bool(self.low_level.low),
-            shadow=self.store.shadow_summary(self.clock.time()))
-
-    def _telemetry(self, now: float) -> None:
-        if self.link is None or not self.publisher.telemetry_due(self.clock.monotonic()):
-            return
-        try:
-            self.link.publish_telemetry(reporting.telemetry(
-                now=now, signals={name: self.signals.value(name) for name in self.readings},
-                mode=self.mode, fallback=bool(self.trust.fallback_reason),
-                phase=self.cycle.state.phase.value, cutting=self.cutting.cutting,
-                view=self.view,
-                units={name: sig.unit for name, sig in self.cfg.io.signals.items()}))
-            self._publish_state("online")  # whatever changed since (alarms, models)
-        except Exception as exc:  # telemetry may be lost; control must not stop for it
-            log.warning("telemetry not published: %s", exc)

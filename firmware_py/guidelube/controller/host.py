@@ -1,0 +1,157 @@
+"""Parts of the Controller's own surface, kept beside it so that the facade stays small
+(loop.py): the safety checks each tick runs (controller/safety.py's rules applied to the
+tick's signals), the host API the supervisors call (supervisors.SupervisorHost), and the
+reporting to the MQTT link (state and telemetry, built by controller/reporting.py).
+
+Each is a mixin of `Controller` and reads the controller's own parts (store, io, clock,
+cycle, relay, link); none holds state of its own."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+from guidelube import __version__
+from guidelube.controller import reporting
+from guidelube.controller.safety import (
+    SENSOR_CURRENT,
+    WATCHDOG_ALARM,
+    judge_currents,
+    judge_watchdogs,
+    unjudged_restored,
+)
+from guidelube.signals import SignalView
+from guidelube.state import local_day, reservoir_forecast
+
+if TYPE_CHECKING:
+    Base = Any
+else:
+    Base = object
+
+log = logging.getLogger("guidelube.controller.loop")
+
+
+class SafetyChecks(Base):
+    """The safety rules each tick applies (docs/controller.md, Safety rules)."""
+
+    _restored_alarms: set[str]  # the controller's: alarms active before the restart
+
+    def _evidence_of_work(self, view: SignalView, now: float) -> SignalView:
+        """Evidence of work beats evidence of rest (controller/safety.py): a feed-axis
+        current at zero while the spindle or the other axis works is a dead clamp, alarmed
+        as `sensor_current` at this poll; its value is then unknown for every part that
+        reads it (motion unknown: the timer; the decision falls back)."""
+        sig, sup = self.sig, self.cfg.supervision
+        roles = {"z_current": sig.z_current, "x_current": sig.x_current,
+                 "spindle_current": sig.spindle_current}
+        verdict = judge_currents(
+            {role: view.value(name) for role, name in roles.items() if name},
+            dead_a=sup.dead_current_a, feed_work_a=self.cfg.cutting.motion_current_a,
+            spindle_work_a=sup.spindle_work_a)
+        if not verdict.dead:
+            self.store.clear_alarm(SENSOR_CURRENT, now)
+            return view
+        self.store.raise_alarm(SENSOR_CURRENT, verdict.message, now)
+        values, problems = dict(view.values), dict(view.problems)
+        for role, why in verdict.dead.items():
+            values[roles[role]] = None
+            problems[roles[role]] = why
+        return replace(view, values=values, problems=problems)
+
+    def _judge_restored(self, now: float) -> None:
+        if not self._restored_alarms or self.ticks < self._judge_restored_after:
+            return
+        for code in sorted(unjudged_restored(self._restored_alarms, self.store.asserted)):
+            if self.store.clear_alarm(code, now):
+                log.info("alarm %s (active before the restart) cleared: its cause is gone",
+                         code)
+        self._restored_alarms = set()
+
+    def _check_watchdogs(self, now: float) -> None:
+        """The last line holds: every poll, each module watchdog the box arms is judged
+        from the adapter's check of it (the adapter re-arms one a module restart
+        stopped); alarmed while any is not armed."""
+        statuses = getattr(self.io, "watchdog_status", None)
+        if statuses is None:
+            return
+        problem = judge_watchdogs(statuses())
+        if problem is None:
+            self.store.clear_alarm(WATCHDOG_ALARM, now)
+        else:
+            self.store.raise_alarm(WATCHDOG_ALARM, problem, now)
+
+
+class SupervisorHost(Base):
+    """What supervisors may do (supervisors.SupervisorHost)."""
+
+    _fault_cause: str | None  # the controller's: the supervisor whose fault holds the cycle
+
+    def alarm(self, code: str, message: str, details: dict[str, Any] | None = None) -> bool:
+        return self.store.raise_alarm(code, message, self.clock.time(), details)
+
+    def clear(self, code: str) -> bool:
+        return self.store.clear_alarm(code, self.clock.time())
+
+    def fault(self, cause: str, reason: str) -> None:
+        self._fault(self.clock.time(), cause, reason)
+
+    def release(self, cause: str) -> None:
+        if self._fault_cause == cause:
+            self._fault_cause = None
+            self._apply(self.cycle.clear_fault(self.clock.monotonic()), self.clock.time())
+
+    def force_relay_off(self, why: str) -> None:
+        self.relay.force_off(why)
+
+    def reservoir_refilled(self) -> None:
+        self.store.reservoir_refilled(self.clock.time())
+
+    def defer(self, action: Callable[[], None]) -> None:
+        if self._applying:
+            self._deferred.append(action)
+        else:
+            action()
+
+
+class Reporting(Base):
+    """The retained state and the telemetry, handed to the MQTT link."""
+
+    def publish_state(self) -> None:
+        self._publish_state("online")
+
+    def _publish_state(self, online: str) -> None:
+        if self.link is not None:
+            self.publisher.state(self.link, self.state_doc())
+
+    def state_doc(self) -> dict[str, Any]:
+        """What `state` says besides online/offline (guidelube.mqtt.payloads.StatePayload)."""
+        today = local_day(self.clock.time())
+        counters = self.store.counters(day_keys=[today])
+        models = reporting.model_versions(
+            self.models.versions(),
+            self.model_rollout.rollout.versions() if self.model_rollout is not None else {})
+        return reporting.state_doc(
+            software=__version__, mode=self.mode, fallback=bool(self.trust.fallback_reason),
+            models=models, alarms=sorted(self.store.active_codes()),
+            today=counters.get("day", {}).get(today, {}),
+            total=counters.get("total", {}).get("all", {}),
+            forecast=reservoir_forecast(self.store, self.clock.time(),
+                                        self.cfg.pump.reservoir_low_ml),
+            reservoir_low=bool(self.low_level.low),
+            shadow=self.store.shadow_summary(self.clock.time()))
+
+    def _telemetry(self, now: float) -> None:
+        if self.link is None or not self.publisher.telemetry_due(self.clock.monotonic()):
+            return
+        try:
+            self.link.publish_telemetry(reporting.telemetry(
+                now=now, signals={name: self.signals.value(name) for name in self.readings},
+                mode=self.mode, fallback=bool(self.trust.fallback_reason),
+                phase=self.cycle.state.phase.value, cutting=self.cutting.cutting,
+                view=self.view,
+                units={name: sig.unit for name, sig in self.cfg.io.signals.items()}))
+            self._publish_state("online")  # whatever changed since (alarms, models)
+        except Exception as exc:  # telemetry may be lost; control must not stop for it
+            log.warning("telemetry not published: %s", exc)
