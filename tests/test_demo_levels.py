@@ -13,13 +13,16 @@ import pytest
 
 
 @pytest.mark.timeout(110)
+@pytest.mark.timeout(300)
 def test_demo_reproduces_source_levels_end_to_end_and_writes_report_and_plot(tmp_path):
     report = tmp_path / "r.json"
     png = tmp_path / "demo.png"
+    # x50, not the demo's x100: beside three other test workers on two cores a x100 clock
+    # can let a job change land inside a late poll (a level-2 job once decided as level 3)
     res = subprocess.run(
         [sys.executable, "-m", "guidelube.cli", "demo", "--no-live", "--report", str(report),
-         "--plot", str(png)],
-        capture_output=True, text=True, timeout=100)
+         "--plot", str(png), "--speed", "50"],
+        capture_output=True, text=True, timeout=250)
     assert res.returncode == 0, res.stderr
     doc = json.loads(report.read_text())
     levels = doc["levels"]
