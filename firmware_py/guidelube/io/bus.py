@@ -287,31 +287,25 @@ class ModbusBus:
     def write_coil(self, target: Target, address: int, on: bool) -> None:
         """One coil written (function 5); a BusFailure when it was not taken."""
         wanted = "ON" if on else "OFF"
-        what = f"writing {wanted} to device {target.name}"
-        try:
-            rr = self._send(target, what, self.client.write_coil, address, on)
-        except _Retry:
-            raise BusFailure(Quality.timeout, f"no reply to {what}") from None
-        if rr.isError():
-            code = int(getattr(rr, "exception_code", 0))
-            raise BusFailure(
-                Quality.exception,
-                f"exception {code} ({EXCEPTION_NAMES.get(code, 'unknown')}) writing {wanted}",
-                code,
-            )
+        self._write(target, f"writing {wanted} to device {target.name}", f"writing {wanted}",
+                    self.client.write_coil, address, on)
 
     def write_register(self, target: Target, address: int, value: int) -> None:
         """One holding register written (function 6); a BusFailure when it was not taken."""
         what = f"writing {value} to register {address} of device {target.name}"
+        self._write(target, what, what, self.client.write_register, address, value)
+
+    def _write(self, target: Target, what: str, tail: str, call: Any, *args: Any) -> None:
+        """One write request; no reply is a timeout, an exception reply names its code."""
         try:
-            rr = self._send(target, what, self.client.write_register, address, value)
+            rr = self._send(target, what, call, *args)
         except _Retry:
             raise BusFailure(Quality.timeout, f"no reply to {what}") from None
         if rr.isError():
             code = int(getattr(rr, "exception_code", 0))
             raise BusFailure(
                 Quality.exception,
-                f"exception {code} ({EXCEPTION_NAMES.get(code, 'unknown')}) {what}",
+                f"exception {code} ({EXCEPTION_NAMES.get(code, 'unknown')}) {tail}",
                 code,
             )
 
