@@ -85,7 +85,8 @@ from guidelube.config import parse_config
 from guidelube.mqtt.link import MqttLink
 cfg = parse_config({"machine": {"site": "plant-1", "machine_id": "lathe-7"},
                     "mqtt": {"host": "127.0.0.1", "port": int(sys.argv[1]),
-                             "keepalive_s": 5}}, "box.toml")
+                             "keepalive_s": 5, "reconnect_min_s": 0.05,
+                             "reconnect_max_s": 0.5}}, "box.toml")
 link = MqttLink(cfg.mqtt, site="plant-1", machine="lathe-7", outbox_path=sys.argv[2],
                 clock=SimulatedClock(1_760_000_000.0))
 link.start()
@@ -116,16 +117,27 @@ def payloads(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
         sub.wait_for(lambda ms: any(m.json().get("status") == "online" for m in ms))
         link.close()
         sub.wait_for(lambda ms: any(m.json().get("reason") == "shutdown" for m in ms))
+        # (on a loaded CI machine its first connect may fail: it retries within 0.5 s; its
+        # log is kept to say why if its online state never comes)
+        log = (tmp / "box.log").open("w+")
         box = subprocess.Popen([sys.executable, "-c", _KILLED_BOX, str(broker.port),
-                                str(tmp / "k.db")], stdout=subprocess.PIPE, text=True)
+                                str(tmp / "k.db")], stdout=subprocess.PIPE, stderr=log,
+                               text=True)
         try:
             assert box.stdout is not None and box.stdout.readline().strip() == "up"
             n = len(sub.messages)
-            sub.wait_for(lambda ms: len(ms) > n)  # its online state
+            try:
+                sub.wait_for(lambda ms: len(ms) > n, timeout_s=60)  # its online state
+            except AssertionError:
+                log.seek(0)
+                raise AssertionError(f"the box's online state never came: {log.read()}")
             os.kill(box.pid, signal.SIGKILL)
         finally:
-            box.wait(timeout=10)
-        sub.wait_for(lambda ms: any(m.json().get("reason") == "lost" for m in ms), timeout_s=20)
+            if box.poll() is None:
+                box.kill()
+            box.wait(timeout=30)
+            log.close()
+        sub.wait_for(lambda ms: any(m.json().get("reason") == "lost" for m in ms), timeout_s=60)
     finally:
         sub.stop()
         broker.stop()

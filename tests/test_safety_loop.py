@@ -215,3 +215,32 @@ def test_a_cut_at_max_on_s_after_a_stall_is_an_alarm(tmp_path):
         assert abs(ctl.relay.delivered_s() - 402.0) < 1e-6  # the ledger has the truth
     finally:
         ctl.close()
+
+
+def test_a_slow_cycle_record_before_the_pump_goes_on_is_not_a_shortened_phase(tmp_path):
+    # on a scaled clock under load (x100 on a busy CI machine) the cycle's record, written
+    # with fsync before the relay is asked ON, took 1.1 simulated seconds: the relay then
+    # ran 14.9 s of a 16 s phase and the box alarmed pump_shortened for its own latency.
+    # The phase is judged from the first ON request; the relay refusing it still counts.
+    cfg = base_config(tmp_path, control={"ordinary_on_s": 10.0, "ordinary_off_s": 300.0},
+                      controller={"mode": "ordinary", "poll_period_s": 1.0},
+                      pump={"max_on_s": 60.0, "min_off_s": 0.0})
+    clock = SimulatedClock(1_800_000_000.0)
+    io = ScriptedMachine(clock)
+    ctl, store = _controller(cfg, clock, io)
+    begin = ctl.recorder.begin
+
+    def slow_begin(*args, **kwargs):
+        clock.advance(2.5)  # two and a half polls of fsync before the relay is asked ON
+        return begin(*args, **kwargs)
+
+    ctl.recorder.begin = slow_begin
+    try:
+        for _ in range(15):
+            ctl.step()
+            clock.advance(1.0)
+        assert "pump_shortened" not in store.active_codes()
+        cycles = store.cycles(limit=5)
+        assert cycles and cycles[-1]["status"] == "completed"
+    finally:
+        ctl.close()

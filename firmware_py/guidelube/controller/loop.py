@@ -49,6 +49,7 @@ from guidelube.controller.outputs import AlarmOutput, MachineIO, Publisher, Pump
 from guidelube.controller.persistence import CyclePersistence
 from guidelube.controller.records import CycleRecorder
 from guidelube.controller.safety import (
+    PhaseLedger,
     judge_delivery,
 )
 from guidelube.controller.sdnotify import SdNotifier
@@ -137,8 +138,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         self._skip_reason = ""
         self._deferred: list[Callable[[], None]] = []
         self._trips_seen = 0  # relay guard cuts at max_on_s already alarmed
-        # (cycle_no, the guard's delivered_s) when that cycle's pump phase started here
-        self._ledger_at: tuple[int, float] | None = None
+        # the guard's ledger when the current cycle's pump phase started here
+        self._ledger_at: PhaseLedger | None = None
         self._restored_alarms: set[str] = set()  # active at start, not yet judged again
         # polls before a restored alarm no rule raised again is cleared: the slowest
         # per-poll rule (the low-level switch's debounce) has judged by then
@@ -414,7 +415,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             else:
                 between = None
             if t.kind == "cycle_started" and t.decision is not None:
-                self._ledger_at = (t.cycle_no, self.relay.delivered_s())
+                self._ledger_at = PhaseLedger(t.cycle_no, self.relay.delivered_s(),
+                                              self.clock.monotonic())
                 self.recorder.begin(t, record or DecisionRecord(t.decision),
                                     run_mode=self.mode, cycle_state=self._state_dict())
                 poll = self._make_poll(now)
@@ -433,12 +435,12 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         `aborted` with the true figure, alarmed, and the pause after it shortened. A phase
         resumed after a restart began in another process; its count stays the cycle's."""
         start = self._ledger_at
-        if start is None or start[0] != t.cycle_no or t.decision is None:
+        if start is None or start.cycle_no != t.cycle_no or t.decision is None:
             return t
-        delivered = self.relay.delivered_s() - start[1]
+        delivered = self.relay.delivered_s() - start.delivered_s
         v = judge_delivery(t.on_s, delivered, pause_s=t.decision.pause_s,
                            min_off_s=self.cfg.pump.min_off_s,
-                           tolerance_s=self.cfg.controller.poll_period_s)
+                           tolerance_s=start.tolerance_s(self.cfg.controller.poll_period_s))
         if v.alarm is None:
             return t
         self.store.raise_alarm(v.alarm, v.message, now)
@@ -470,6 +472,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
 
     def _drive_pump(self, now: float) -> None:
         want = self.cycle.pump_on
+        if want and self._ledger_at is not None:
+            self._ledger_at.ask(self.clock.monotonic())
         on, cut = self.pump.request(want)
         if cut:
             # the guard cut the pump at max_on_s: end the phase so records match the pump

@@ -87,6 +87,28 @@ class DeliveryVerdict:
     pause_s: float  # the pause after it (shrunk with the oil that never came)
 
 
+@dataclass
+class PhaseLedger:
+    """Where the guard's ledger stood when a pump phase started in this process: the
+    phase's delivery is the ledger's growth since. `asked_mono` is when the loop first asked
+    the relay ON for it; the box's own work between the phase's start and that request
+    (its record written with fsync, which a scaled clock under load stretches past a poll)
+    is the box's latency, not the relay's shortfall, and is added to the tolerance."""
+
+    cycle_no: int
+    delivered_s: float
+    started_mono: float
+    asked_mono: float | None = None
+
+    def ask(self, mono: float) -> None:
+        if self.asked_mono is None:
+            self.asked_mono = mono
+
+    def tolerance_s(self, poll_period_s: float) -> float:
+        lag = 0.0 if self.asked_mono is None else max(0.0, self.asked_mono - self.started_mono)
+        return poll_period_s + lag
+
+
 def judge_delivery(planned_s: float, delivered_s: float, *, pause_s: float,
                    min_off_s: float, tolerance_s: float, why: str = "") -> DeliveryVerdict:
     """A pump phase planned for `planned_s` in which the relay was confirmed ON for
