@@ -19,6 +19,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 from controller_support import sim_controller_data, toml_dumps
 from mqtt_helpers import free_port
@@ -183,4 +184,7 @@ def login(driver: Any, base: str, password: str = PASSWORD, next_path: str = "/a
     driver.get(f"{base}/login?next={next_path}")
     driver.find_element(By.ID, "password").send_keys(password)
     driver.find_element(By.CSS_SELECTOR, "#login-form button[type=submit]").click()
-    wait_until(lambda: driver.current_url.endswith(next_path), 10, "the page after login")
+    # the login page's own URL ends with ?next=/actions: wait for the path itself, loaded
+    wait_until(lambda: urlsplit(driver.current_url).path == next_path
+               and driver.execute_script("return document.readyState") == "complete",
+               10, "the page after login")

@@ -340,6 +340,9 @@ def test_lube_now_runs_one_bounded_manual_cycle_and_refuses_while_pumping(rig):
     assert r.io.coils["pump_relay"]
     with pytest.raises(GuidelubeError, match="a pump cycle is running"):
         r.ctl.handle_command("lube-now", {})
+    # a bad argument gets the argument's answer whatever the pump is doing
+    with pytest.raises(GuidelubeError, match="must be > 0 and <= 60"):
+        r.ctl.handle_command("lube-now", {"seconds": 61})
     r.run_for(10)
     assert r.cycles()[-1]["on_s"] == pytest.approx(5.0)
     with pytest.raises(GuidelubeError, match="must be > 0 and <= 60"):

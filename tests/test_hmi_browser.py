@@ -167,7 +167,13 @@ def test_job_lube_now_and_reservoir_from_the_actions_page(rig: Rig, driver: Any)
     assert reply["status"] == 409 and "max_on_s" in reply["body"], reply
     before = rig.state()["cycle_no"]
     wait_until(lambda: rig.state()["phase"] != "pumping", 30, "no pump cycle running")
-    assert _submit(driver, "form-lube-now", {"seconds": "3"}) == "done"
+    # right after a phase the relay guard rests the pump for min_off_s and says so; the
+    # operator sends it again once it may run
+    replies: list[str] = []
+    wait_until(lambda: replies.append(_submit(driver, "form-lube-now", {"seconds": "3"}))
+               or replies[-1] == "done" or "relay guard" not in replies[-1], 20,
+               "a lube-now the relay guard lets through")
+    assert replies[-1] == "done", replies
     wait_until(lambda: rig.state()["cycle_no"] > before, 15, "the manual cycle")
     assert _submit(driver, "form-reservoir-refilled", {"capacity_ml": "5000"}) == "done"
     driver.get(rig.base + "/history")
@@ -180,7 +186,9 @@ def test_login_mode_change_and_alarm_acknowledgement_work(rig: Rig, driver: Any)
     _shot(driver, "login")
     driver.find_element(By.ID, "password").send_keys("not the password")
     driver.find_element(By.CSS_SELECTOR, "#login-form button[type=submit]").click()
-    assert "Wrong password" in driver.find_element(By.ID, "login-error").text
+    # the login page answers the POST with a new page: wait for it, not for the click
+    wait_until(lambda: "Wrong password" in (_text(driver, "#login-error") or ""), 15,
+               "the wrong-password line")
     login(driver, rig.base)
     cookie = driver.get_cookie("guidelube_session")
     assert cookie["httpOnly"] is True and cookie["sameSite"] == "Strict"

@@ -130,7 +130,7 @@ def payloads(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
                 sub.wait_for(lambda ms: len(ms) > n, timeout_s=60)  # its online state
             except AssertionError:
                 log.seek(0)
-                raise AssertionError(f"the box's online state never came: {log.read()}")
+                raise AssertionError(f"the box's online state never came: {log.read()}") from None
             os.kill(box.pid, signal.SIGKILL)
         finally:
             if box.poll() is None:

@@ -54,17 +54,19 @@ def mode(ctl: Controller, args: dict[str, Any]) -> dict[str, Any]:
 
 
 def lube_now(ctl: Controller, args: dict[str, Any]) -> dict[str, Any]:
-    s = ctl.cycle.state
-    if s.phase is Phase.PUMPING:
-        raise GuidelubeError("lube-now: a pump cycle is running")
-    if s.phase is Phase.FAULT:
-        raise GuidelubeError(f"lube-now: pump in fault ({s.fault_reason})")
+    # the request is judged before the pump's state: a bad argument gets the same answer
+    # whatever the pump is doing
     max_on_s = ctl.cfg.pump.max_on_s
     secs = args.get("seconds", ctl.cfg.control.ordinary_on_s)
     if (isinstance(secs, bool) or not isinstance(secs, int | float)
             or not 0 < secs <= max_on_s):
         raise InputError(f"lube-now seconds = {secs!r}: must be > 0 and <= {max_on_s:g} "
                          "([pump] max_on_s)")
+    s = ctl.cycle.state
+    if s.phase is Phase.PUMPING:
+        raise GuidelubeError("lube-now: a pump cycle is running")
+    if s.phase is Phase.FAULT:
+        raise GuidelubeError(f"lube-now: pump in fault ({s.fault_reason})")
     wait_s = ctl.relay.ready_in()
     if wait_s > 0:
         # the relay guard would refuse the ON: say so now instead of recording oil that
