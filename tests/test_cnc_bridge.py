@@ -197,6 +197,30 @@ def test_opcua_check_lists_what_it_found_and_names_what_is_missing(tmp_path: Pat
         server.stop()
 
 
+@pytest.mark.timeout(120)
+def test_a_bridge_whose_cnc_is_gone_stops_within_seconds_of_sigterm(tmp_path: Path) -> None:
+    """Each failed OPC UA connect left its client's event-loop thread running: the process
+    could not exit, and systemd (or a test) waited for its kill time-out."""
+    from mqtt_helpers import free_port
+
+    pytest.importorskip("asyncua")
+    cfg = _config(tmp_path, "opcua", f"opc.tcp://127.0.0.1:{free_port()}", timeout_s=0.5,
+                  sample_s=0.1)
+    bridge = _bridge(cfg, tmp_path)
+    try:
+        out = link.default_path(tmp_path / "state.db")
+        # several refused connects, each with its own client
+        _wait_link(out, lambda d: "cannot connect" in (d.get("problem") or ""), timeout_s=60)
+        time.sleep(1.0)
+        bridge.terminate()
+        t0 = time.monotonic()
+        bridge.wait(timeout=60)
+        assert time.monotonic() - t0 < 10.0
+        assert bridge.returncode == 0
+    finally:
+        _stop(bridge)
+
+
 def _cycles(db: Path) -> list[dict[str, Any]]:
     try:
         conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5)

@@ -83,7 +83,7 @@ LINE = re.compile(r"shadow: (\d+) cycles, pumped ([\d.]+) ml, smart would have p
 
 @pytest.mark.timeout(900)
 def test_forty_minute_shadow_run_status_and_history_page_agree_with_the_records(tmp_path):
-    rig = Rig(tmp_path, speed=20.0, poll_period_s=1.0, controller={"mode": "shadow"},
+    rig = Rig(tmp_path, speed=60.0, poll_period_s=1.0, controller={"mode": "shadow"},
               control={"pause_s": 60.0, "ordinary_off_s": 60.0})
     driver = browser() if HAVE_CHROMIUM else None
     try:

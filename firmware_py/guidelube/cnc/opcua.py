@@ -64,6 +64,10 @@ class OpcUaSource:
         try:
             client.connect()
         except Exception as exc:
+            # the client runs its own event-loop thread from its creation: a connect that
+            # failed must end it too, or every refused connect leaves a thread that keeps
+            # the process from exiting (a SIGTERM then waits for systemd's kill)
+            _release(client)
             raise SourceError(f"OPC UA {self.cfg.endpoint}: cannot connect: "
                               f"{type(exc).__name__}: {exc}"[:200]) from None
         self._client = client
@@ -198,7 +202,20 @@ class OpcUaSource:
     def close(self) -> None:
         client, self._client = self._client, None
         if client is not None:
-            try:
-                client.disconnect()
-            except Exception:  # noqa: BLE001 - a dead session
-                pass
+            _release(client)
+
+
+def _release(client: Any) -> None:
+    """Disconnect a sync client and end its event-loop thread whatever the session's state
+    (asyncua's disconnect stops the thread in a finally; a client that never connected
+    may fail before it, so the thread is stopped here as well)."""
+    try:
+        client.disconnect()
+    except Exception:  # noqa: BLE001 - a dead or never-opened session
+        pass
+    tloop = getattr(client, "tloop", None)
+    if tloop is not None and getattr(client, "close_tloop", False) and tloop.is_alive():
+        try:
+            tloop.stop()
+        except Exception:  # noqa: BLE001 - already stopping
+            pass
