@@ -5,6 +5,7 @@ Each was a traceback in the log, a dropped connection or a request served past a
 from __future__ import annotations
 
 import logging
+import re
 import socket
 from pathlib import Path
 from typing import Any
@@ -22,13 +23,26 @@ def page(tmp_path: Path) -> Any:
     server.close()
 
 
+def _answered(out: bytes) -> bool:
+    """`out` holds at least one whole response (its head and Content-Length bytes)."""
+    end = out.find(b"\r\n\r\n")
+    if end < 0:
+        return False
+    m = re.search(rb"(?im)^content-length: *(\d+)", out[:end])
+    return m is not None and len(out) >= end + 4 + int(m.group(1))
+
+
 def _exchange(port: int, data: bytes) -> bytes:
+    """What the page sends back until it closes, or until it has answered and then says
+    nothing for half a second (a kept-alive connection)."""
     with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
         s.sendall(data)
         out = b""
         try:
             while chunk := s.recv(65536):
                 out += chunk
+                if _answered(out):
+                    s.settimeout(0.5)
         except TimeoutError:
             pass
         return out
@@ -67,6 +81,7 @@ def test_an_empty_host_is_no_host_and_cannot_skip_the_host_check(page):
 def test_a_host_with_junk_after_the_name_gets_421(page, host):
     out = _exchange(page[2], f"GET /api/state HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
     assert out.startswith(b"HTTP/1.1 421"), (host, out[:40])
+    assert b"\r\nConnection: close\r\n" in out  # and the connection is not kept
 
 
 def test_an_absolute_form_target_naming_another_host_is_refused(page):

@@ -942,6 +942,10 @@ class _Reactor:
     def _respond(self, conn: _Conn, resp: Response) -> None:
         conn.busy = True
         conn.served += 1
+        if resp.status == 421:
+            # a connection aimed at another host is not kept (RFC 9110 15.5.20: the client
+            # may retry on another connection); it would hold one of the page's slots
+            conn.keep = False
         data = encode_response(resp, version=resp.version, keep=conn.keep,
                                head=resp.head_only)
         conn.out = memoryview(data)
