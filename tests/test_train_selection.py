@@ -477,3 +477,28 @@ def test_memberships_by_distinct_level_are_the_row_by_row_ones(monkeypatch) -> N
         for p, q in zip(a, b, strict=True):
             assert p.train_rmse == q.train_rmse
             assert np.array_equal(p.model.predict(x), q.model.predict(x))
+
+
+def test_a_large_plain_fit_starts_from_nested_subsamples_and_ends_no_worse_than_cold(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # the warm start (lm.WARM_START_ROWS), shrunk so that 6,000 rows are "many": the first
+    # full-data iteration starts near the cold start's end, the end is no worse, the same
+    # seed gives the same model, and the CV's weighted folds never warm-start
+    monkeypatch.setattr(lm, "WARM_START_ROWS", 80)
+    monkeypatch.setattr(lm, "WARM_START_MIN_ROWS", 640)
+    assert lm.warm_start_sizes(6000) == [80, 640] and lm.warm_start_sizes(639) == []
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0, 1, (6000, 3))
+    y = 10 * np.sin(3 * x[:, 0]) + 5 * x[:, 1] ** 2 + 3 * x[:, 2] + rng.normal(0, 0.3, 6000)
+    init = genfis_grid(x, [3, 3, 2], "gbellmf", 1)
+    cold = lm.train_batch([init.copy()], x, y, None, 4, ridge=1e-9, warm_start=False)
+    warm = lm.train_batch([init.copy()], x, y, None, 4, ridge=1e-9)
+    again = lm.train_batch([init.copy()], x, y, None, 4, ridge=1e-9)
+    assert cold is not None and warm is not None and again is not None
+    assert len(warm[0].train_rmse) == 4  # the iterations on all rows, as asked
+    assert warm[0].train_rmse[0] < cold[0].train_rmse[1]  # iteration 1 beats cold's 2nd
+    assert warm[0].train_rmse[-1] <= cold[0].train_rmse[-1] * (1 + 1e-4)
+    assert np.allclose(warm[0].model.predict(x), again[0].model.predict(x), rtol=1e-12)
+    folds = np.ones((1, 6000))
+    weighted = lm.train_batch([init.copy()], x, y, folds, 4, ridge=1e-9)
+    assert weighted is not None
+    assert np.allclose(weighted[0].model.predict(x), cold[0].model.predict(x), rtol=1e-9)

@@ -52,6 +52,19 @@ CHUNK_BYTES = 8 * 2**20
 # two evaluations are alive at once (the current and the trial). 100,000 rows of a 27-rule
 # grid fit (30 MB: 15 % less CPU, peak memory 65 -> 144 MB); a million rows do not.
 FIRING_CACHE_BYTES = 32 * 2**20
+# a plain fit of at least WARM_START_MIN_ROWS rows starts from a premise fitted on seeded
+# nested subsamples of WARM_START_ROWS, 8x as many, ... (up to an eighth of the rows): LM
+# from the grid's initial premise needs 4-10 passes over the data to come near its error,
+# each pass costs the rows, and 4,096 rows place 81 premise parameters to within a few
+# tenths of a percent of the full fit's error (benchmarks/RESULTS-anfis-speed.md), so the
+# full-data iterations start where they would have ended. The grid data the models are
+# built from (48 rows) never reach it.
+WARM_START_ROWS = 4096
+WARM_START_MIN_ROWS = 8 * WARM_START_ROWS
+WARM_START_GROWTH = 8
+# a later, larger subsample starts near its answer: a few iterations refine it
+WARM_STAGE_ITERATIONS = 3
+WARM_START_SEED = 20261224
 
 
 def mf_eval(mf_type: str, z: FloatArray, params: FloatArray) -> FloatArray:
@@ -445,6 +458,7 @@ def train_batch(
     on_iteration: Callable[[int, float, float | None], None] | None = None,
     keep_models: bool = True,
     prune: Callable[[int, dict[int, FloatArray]], np.ndarray | None] | None = None,
+    warm_start: bool = True,
 ) -> list[TrainResult] | None:
     """Train F models of one structure (same MF type, rules, order and normalisation) on
     raw x (N, n), y (N,), fold f on the rows where weights[f] is 1. Returns one result per
@@ -462,10 +476,20 @@ def train_batch(
 
     A model that stops (converged, at the damping limit or pruned) leaves the batch once a
     quarter of the batch has stopped: its parameters no longer change, so the others'
-    arithmetic no longer carries it (its trace and history keep its last values)."""
+    arithmetic no longer carries it (its trace and history keep its last values).
+
+    One model on all its rows (no weights), with many rows: the premise first comes from
+    subsamples (see WARM_START_ROWS; warm_start=False: from the model given); `iterations`
+    and the history count the iterations on all rows."""
+    stop = should_stop or (lambda: False)
+    if (warm_start and weights is None and len(models) == 1 and tune_premise
+            and iterations > 1 and x.shape[0] >= WARM_START_MIN_ROWS):
+        warm = _warm_start(models[0], x, y, iterations, ridge, stop)
+        if warm is None:
+            return None
+        models = [warm]
     base = models[0]
     f_count = len(models)
-    stop = should_stop or (lambda: False)
     # no weights: a read-only view of ones, not a copy (8 MB at a million rows)
     w = (np.broadcast_to(1.0, (f_count, x.shape[0])) if weights is None
          else np.asarray(weights, dtype=np.float64))
@@ -617,6 +641,36 @@ def train_batch(
             res.check_rmse = snapshot.history
         results.append(res)
     return results
+
+
+def warm_start_sizes(rows: int) -> list[int]:
+    """The nested subsample sizes a plain fit of `rows` rows starts from (none: too few)."""
+    sizes: list[int] = []
+    if rows < WARM_START_MIN_ROWS:
+        return sizes
+    m = WARM_START_ROWS
+    while m * WARM_START_GROWTH <= rows:
+        sizes.append(m)
+        m *= WARM_START_GROWTH
+    return sizes
+
+
+def _warm_start(model: Anfis, x: FloatArray, y: FloatArray, iterations: int,
+                ridge: float | FloatArray, stop: Callable[[], bool]) -> Anfis | None:
+    """The model with its premise fitted on growing seeded subsamples of the rows, each
+    stage starting from the last (None: stopped)."""
+    sizes = warm_start_sizes(x.shape[0])
+    # nested: each stage's rows include the last's; sorted, so rows are read in order
+    sample = np.random.default_rng(WARM_START_SEED).choice(x.shape[0], sizes[-1], replace=False)
+    current, its = model, iterations
+    for m in sizes:
+        rows = np.sort(sample[:m])
+        res = train_batch([current], x[rows], y[rows], None, its, ridge=ridge,
+                          should_stop=stop, warm_start=False)
+        if res is None or res[0].interrupted:
+            return None
+        current, its = res[0].model, min(iterations, WARM_STAGE_ITERATIONS)
+    return current
 
 
 def _model_of(template: Anfis, theta: list[FloatArray], c: FloatArray, f: int,
