@@ -225,7 +225,9 @@ def test_a_damaged_state_file_is_moved_aside_the_relay_switched_off_first_and_ru
     sim.start()
     try:
         sim.machine.set_relay(True)  # left ON by whatever ran before
-        data = sim_controller_data(tmp_path, sim.port)
+        # the maker's timer pumps at once, and a planned end lets the phase finish: a short
+        # ordinary phase keeps the run short
+        data = sim_controller_data(tmp_path, sim.port, control={"ordinary_on_s": 2.0})
         (tmp_path / "state.db").write_bytes(b"not a database " * 200)
         cfg = tmp_path / "lathe.toml"
         cfg.write_text(toml_dumps(data))
