@@ -17,11 +17,11 @@ import pytest
 def test_demo_reproduces_source_levels_end_to_end_and_writes_report_and_plot(tmp_path):
     report = tmp_path / "r.json"
     png = tmp_path / "demo.png"
-    # x50, not the demo's x100: beside three other test workers on two cores a x100 clock
-    # can let a job change land inside a late poll (a level-2 job once decided as level 3)
+    # the demo's own x100 (a job change inside a late poll once gave a level-2 job the
+    # next job's current: a change of conditions now ends the cutting window)
     res = subprocess.run(
         [sys.executable, "-m", "guidelube.cli", "demo", "--no-live", "--report", str(report),
-         "--plot", str(png), "--speed", "50"],
+         "--plot", str(png)],
         capture_output=True, text=True, timeout=250)
     assert res.returncode == 0, res.stderr
     doc = json.loads(report.read_text())

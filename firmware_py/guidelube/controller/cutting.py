@@ -5,7 +5,11 @@ current during cutting, ignoring the short spikes at the reversals of motion (BR
 section 3, 6). The polled value is already a peak-to-peak amplitude (the I/O part converts
 the transducer signal); this tracker only decides where a window starts and ends (threshold
 with a minimum duration) and leaves the first and last `spike_max_s` of a window out of IM,
-which is where the reversal spikes fall. Pure: values and times in, windows out.
+which is where the reversal spikes fall. A change of the (complete) cutting conditions in
+the middle of a cut ends the window there and starts the next: an IM is measured under one
+set of conditions, never across a job change (a late poll that misses the pause between
+two jobs' passes would otherwise give the next, heavier job's current to the last one's
+conditions). Pure: values and times in, windows out.
 
 Why not IM as the level sustained for a spike-rejection time (a rule that needs samples
 denser than that, a waveform block): the controller sees one polled value every 0.5-3 s,
@@ -24,6 +28,8 @@ class CutWindow:
     im_a: float
     x_current_a: float | None  # maximum over the window (IM of the X axis), when configured
     spindle_current_a: float | None  # mean over the window
+    # the complete conditions the window was cut under (None: none were complete in it)
+    conditions: dict[str, float | None] | None = None
 
 
 @dataclass
@@ -33,6 +39,7 @@ class CuttingTracker:
     spike_max_s: float
     cutting: bool = False
     _samples: list[tuple[float, float, float | None, float | None]] = field(default_factory=list)
+    _conditions: dict[str, float | None] | None = None  # the open window's
 
     def update(
         self,
@@ -42,16 +49,27 @@ class CuttingTracker:
         plc_cutting: bool | None = None,
         x_current_a: float | None = None,
         spindle_current_a: float | None = None,
+        conditions: dict[str, float | None] | None = None,
     ) -> CutWindow | None:
-        """Feed one poll; returns a window when one has just ended."""
+        """Feed one poll; returns a window when one has just ended. `conditions`: this
+        poll's cutting conditions (only complete ones count: an unknown value does not end
+        a window, a different known one does)."""
         if plc_cutting is not None:
             active = plc_cutting
         else:
             active = z_current_a is not None and z_current_a >= self.detect_current_a
+        complete = (dict(conditions) if conditions is not None
+                    and all(v is not None for v in conditions.values()) else None)
         if active and z_current_a is not None:
             self.cutting = True
+            closed = None
+            if (complete is not None and self._conditions is not None
+                    and complete != self._conditions and self._samples):
+                closed = self._close(now)  # the job changed in the middle of the cut
+            if complete is not None and self._conditions is None:
+                self._conditions = complete
             self._samples.append((now, z_current_a, x_current_a, spindle_current_a))
-            return None
+            return closed
         if active:
             # the PLC says it cuts but the current is unreadable: the machine cuts all the
             # same (motion is not unknown), but IM must come from read values only, so the
@@ -66,6 +84,7 @@ class CuttingTracker:
 
     def _close(self, now: float) -> CutWindow | None:
         samples, self._samples = self._samples, []
+        conditions, self._conditions = self._conditions, None
         if not samples:
             return None
         start, end = samples[0][0], samples[-1][0]
@@ -81,4 +100,5 @@ class CuttingTracker:
             im_a=max(s[1] for s in use),
             x_current_a=max(xs) if xs else None,
             spindle_current_a=sum(sp) / len(sp) if sp else None,
+            conditions=conditions,
         )

@@ -308,10 +308,11 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
     def _observe(self, now: float) -> None:
         sig = self.sig
         mono = self.clock.monotonic()
-        seen = self.observer.observe(self.signals, mono)
+        seen = self.observer.observe(self.signals, mono, self.conditions(now))
         self.idle.on_poll(mono, seen.moving)
         if seen.window is not None:
-            cond = self.conditions()
+            # the conditions the window was cut under (a job change ends a window)
+            cond = seen.window.conditions or self.conditions()
             self.observer.on_cut(seen.window, cond)
             self.view["im_a"] = seen.window.im_a
             temps = {n: v for n in sig.temperatures

@@ -48,14 +48,18 @@ class MachineObserver:
         # the cutting conditions last read complete (the PLC's, while the spindle ran)
         self.last_conditions: Conditions | None = None
 
-    def observe(self, view: SignalView, mono: float) -> Observed:
+    def observe(self, view: SignalView, mono: float,
+                conditions: Conditions | None = None) -> Observed:
+        """`conditions`: this poll's; a window cut under other complete conditions ends
+        when they change (CuttingTracker)."""
         sig = self.cfg.controller.signals
         z = view.value(sig.z_current)
         x = view.value(sig.x_current)
         spindle = view.value(sig.spindle_current)
         plc = view.flag(sig.plc_cutting) if sig.plc_cutting else None
         window = self.cutting.update(
-            mono, z, plc_cutting=plc, x_current_a=x, spindle_current_a=spindle
+            mono, z, plc_cutting=plc, x_current_a=x, spindle_current_a=spindle,
+            conditions=conditions,
         )
         moving: bool | None
         if z is not None:
