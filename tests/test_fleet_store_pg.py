@@ -207,13 +207,20 @@ def test_oil_reads_whole_days_from_the_rollup_and_a_partial_first_day_from_the_e
     store.close()
     since = datetime.fromtimestamp(DAY1 + 1800, UTC).isoformat()  # after m1-1, same day
     assert main(["fleet", "oil", "--db", pg_url, "--since", since, "--json"]) == 0
-    got = {(r["machine"], r["day"]): (r["cycles"], r["oil_ml"])
-           for r in json.loads(capsys.readouterr().out)}
+    out = capsys.readouterr().out
+    got = {(r["machine"], r["day"]): (r["cycles"], r["oil_ml"]) for r in json.loads(out)}
+    # one row a line between the brackets (jq and grep both read it)
+    lines = out.splitlines()
+    assert lines[0] == "[" and lines[-1] == "]"
+    assert [json.loads(ln.rstrip(","))["machine"] for ln in lines[1:-1]] == ["m1", "m1", "m2"]
     assert got == {("m1", "2026-12-01"): (1, 11.0), ("m1", "2026-12-02"): (1, 12.0),
                    ("m2", "2026-12-02"): (1, 13.0)}
     assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-12-01", "--machine", "m2",
                  "--json"]) == 0
     assert [r["machine"] for r in json.loads(capsys.readouterr().out)] == ["m2"]
+    assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-12-01", "--machine", "none",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == []
 
 
 def test_reports_refuse_a_database_without_a_store_and_an_unreachable_server(

@@ -465,7 +465,10 @@ def run_oil(args: argparse.Namespace) -> int:
     if args.plot:
         plot(rows, args.plot)
     if args.json:
-        print(json.dumps(rows, indent=1))
+        # one row a line, by the C encoder: indent= takes json's pure-Python encoder, which
+        # was most of the command's own time for 30 days of 500 machines (15,000 rows)
+        encode = json.JSONEncoder().encode
+        sys.stdout.write("[\n" + ",\n".join(map(encode, rows)) + "\n]\n" if rows else "[]\n")
         return 0
     try:
         from rich.console import Console

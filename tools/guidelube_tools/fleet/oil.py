@@ -63,20 +63,34 @@ def oil_report(
     day); only the per-cycle baseline of events without one is added here, because it
     depends on --ordinary-on-s and --flow-ml-min."""
     baseline_per_cycle = ordinary_on_s * flow_ml_min / 60.0
+    kinds = {(True, False): "machine time", (False, True): "per cycle",
+             (True, True): "machine time + per cycle", (False, False): ""}
     rows = []
+    # plain statements and five round() calls a row (were a comprehension and seven): 15,000
+    # rows for 30 days of 500 machines
     for (m, day, cycles, smart, ordinary, shadow, other, oil, base, run_s,
          no_base) in store.oil_days(since, machine):
-        baseline = base + no_base * baseline_per_cycle
-        kinds = (["machine time"] if cycles > no_base else []) + (["per cycle"] if no_base else [])
-        saved = round(baseline, 3) - round(oil, 3)
-        modes = {k: v for k, v in (("ordinary", ordinary), ("other", other), ("shadow", shadow),
-                                   ("smart", smart)) if v}
+        oil = round(oil, 3)
+        exact = base + no_base * baseline_per_cycle
+        baseline = round(exact, 3)
+        saved = baseline - oil
+        modes: dict[str, int] = {}
+        if ordinary:
+            modes["ordinary"] = ordinary
+        if other:
+            modes["other"] = other
+        if shadow:
+            modes["shadow"] = shadow
+        if smart:
+            modes["smart"] = smart
         rows.append({
-            "machine": m, "day": day, "cycles": cycles, "oil_ml": round(oil, 3),
-            "baseline_ml": round(baseline, 3), "machine_h": round(run_s / 3600.0, 3),
-            "modes": modes, "baseline": " + ".join(kinds),
+            "machine": m, "day": day, "cycles": cycles, "oil_ml": oil,
+            "baseline_ml": baseline, "machine_h": round(run_s / 3600.0, 3),
+            "modes": modes, "baseline": kinds[(cycles > no_base, bool(no_base))],
             "saved_ml": round(saved, 3),
-            "saved_pct": round(100.0 * saved / baseline, 1) if baseline else 0.0,
+            "saved_pct": round(100.0 * saved / exact, 1) if exact else 0.0,
+            "shadow_cycles": 0, "shadow_pumped_ml": 0.0, "shadow_smart_ml": 0.0,
+            "shadow_saving_ml": None, "shadow_saving_pct": None,
         })
     _add_shadow(store, since, machine, rows)
     return rows
@@ -84,10 +98,8 @@ def oil_report(
 
 def _add_shadow(store: PostgresStore | SqliteStore, since: float, machine: str | None,
                 rows: list[dict[str, Any]]) -> None:
-    """The would-be saving of each row with shadow cycles (see the module's docstring)."""
-    for r in rows:
-        r.update(shadow_cycles=0, shadow_pumped_ml=0.0, shadow_smart_ml=0.0,
-                 shadow_saving_ml=None, shadow_saving_pct=None)
+    """The would-be saving of each row with shadow cycles (see the module's docstring); the
+    rows come with the shadow fields at zero and None."""
     wanted = {(r["machine"], r["day"]): r for r in rows if r["modes"].get("shadow")}
     if not wanted:
         return
