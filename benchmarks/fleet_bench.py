@@ -1,6 +1,7 @@
 """The fleet store, measured: ingest, recorders through a real Mosquitto, and the reports.
 
     .venv/bin/python benchmarks/fleet_bench.py [--machines 500] [--days 30] [--backlog-days 3]
+        [--live-rate 3000] [--only-load | --no-load]
 
 1. Ingest without the broker, on a private PostgreSQL cluster (durable: fsync on), against
    the recorder's previous store in the same run (one INSERT and commit per event into an
@@ -9,8 +10,9 @@
    288 lube events per machine-day, one in 20 sent twice, telemetry hourly, state daily)
    through Mosquitto into two `guidelube fleet record --db postgresql://...` processes.
    The first `--backlog-days` are published while the recorders are away (their sessions
-   queue them) and timed as they catch up; the rest is published live and timed as the
-   recorders keep up. Every count and sum is then checked against what was published.
+   queue them) and timed as they catch up; the rest is published live, paced at
+   `--live-rate` events/s (a flat-out publisher would only build a queue at the broker: a
+   second catch-up), with the recorders' lag behind it sampled each second. Every count and sum is then checked against what was published.
    The publisher writes MQTT 3.1.1 packets on a raw socket (QoS 1, a window of unacked
    PUBLISHes): paho's own publisher tops out near 1,000 msg/s on this machine, which would
    measure paho, not the recorders.
@@ -19,7 +21,9 @@
    500 machines x 365 days and a year of raw events of 20 machines, with
    the raw aggregate over all events as the peer the rollup replaces.
 
-Prints a Markdown table; benchmarks/RESULTS-fleet.md holds a run. Not run by the tests.
+Each section carries the load average before and after it (other sessions share the
+machine), the load phase the CPU seconds of the recorders and of Mosquitto. Prints JSON;
+benchmarks/RESULTS-fleet.md holds a run. Not run by the tests.
 """
 
 from __future__ import annotations
@@ -134,6 +138,18 @@ class RawPublisher:
 
 
 # -- helpers ---------------------------------------------------------------------------------
+def load_now() -> str:
+    """The load averages (1, 5, 15 min) and the UTC time: other sessions share the machine."""
+    one, five, fifteen = os.getloadavg()
+    return f"{datetime.now(UTC):%H:%M:%S} UTC load {one:.2f} {five:.2f} {fifteen:.2f}"
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (all its threads) so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def median_ms(fn: Any, n: int) -> float:
     out = []
     for _ in range(n):
@@ -228,7 +244,7 @@ def bench_ingest(pg: PgCluster, n_events: int) -> dict[str, float]:
 
 # -- 2. the load -----------------------------------------------------------------------------
 def bench_load(pg: PgCluster, url: str, machines: int, days: int, backlog_days: int,
-               tmp: Path) -> dict[str, Any]:
+               tmp: Path, live_rate: float) -> dict[str, Any]:
     truth = Truth()
     published = {"events": 0, "duplicates": 0, "messages": 0}
     gen = messages(machines, days, 288, 20, 1)
@@ -271,18 +287,39 @@ def bench_load(pg: PgCluster, url: str, machines: int, days: int, backlog_days: 
         procs = [recorder(broker.port, url, n, e) for n, e in zip(names, errs, strict=True)]
         wait_handled(errs, backlog, procs, published["events"])
         out["catch_up_s"] = time.perf_counter() - t
-        # live: the rest while the recorders run
+        out["catch_up_load"] = load_now()
+        out["catch_up_recorders_cpu_s"] = sum(cpu_s(p.pid) for p in procs)
+        out["catch_up_broker_cpu_s"] = cpu_s(broker.proc.pid)  # type: ignore[union-attr]
+        # live: the rest while the recorders run, paced at live_rate events a second (a
+        # flat-out publisher only builds a queue at the broker: that is a second catch-up)
         before = published["messages"]
+        before_events = published["events"] + published["duplicates"]
+        max_lag, next_sample = 0, 0.0
         t = time.perf_counter()
         if held is not None:
             send(*held)
             for m in gen:
                 send(*m)
+                sent = published["events"] + published["duplicates"] - before_events
+                if m[0].endswith("/event/lube") and sent % 500 == 0:
+                    pub.flush()
+                    now = time.perf_counter()
+                    if now >= next_sample:
+                        max_lag = max(max_lag, before_events + sent - handled(errs))
+                        next_sample = now + 1.0
+                    ahead = t + sent / live_rate - time.perf_counter()
+                    if ahead > 0:
+                        time.sleep(ahead)
         pub.close()
+        out["live_rate"] = live_rate
+        out["live_max_lag_events"] = max_lag
         out["live_publish_s"] = time.perf_counter() - t
         total = published["events"] + published["duplicates"]
         wait_handled(errs, total, procs, published["events"])
         out["live_s"] = time.perf_counter() - t
+        out["live_load"] = load_now()
+        out["recorders_cpu_s"] = sum(cpu_s(p.pid) for p in procs)
+        out["broker_cpu_s"] = cpu_s(broker.proc.pid)  # type: ignore[union-attr]
         out["live_events"] = total - backlog
         out["live_messages"] = published["messages"] - before
         counts = stop(procs)
@@ -425,27 +462,40 @@ def main() -> int:
     p.add_argument("--machines", type=int, default=500)
     p.add_argument("--days", type=int, default=30)
     p.add_argument("--backlog-days", type=int, default=3)
+    p.add_argument("--live-rate", type=float, default=3000.0,
+                   help="events/s the publisher keeps to after the backlog")
     p.add_argument("--ingest-events", type=int, default=100_000)
     p.add_argument("--year-raw-machines", type=int, default=20)
     p.add_argument("--only-load", action="store_true", help="the broker load and its check only")
+    p.add_argument("--no-load", action="store_true", help="ingest, month and year only")
     a = p.parse_args()
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, PgCluster(durable=True) as pg:
         if not a.only_load:
-            res["ingest"] = bench_ingest(pg, a.ingest_events)
+            before = load_now()
+            res["ingest"] = {**bench_ingest(pg, a.ingest_events), "load": [before, load_now()]}
             print(json.dumps(res["ingest"]), flush=True)
-            res["month"] = bench_month(pg)
+            before = load_now()
+            res["month"] = {**bench_month(pg), "load": [before, load_now()]}
             print(json.dumps(res["month"]), flush=True)
-            res["year"] = bench_year(pg, a.year_raw_machines)
+            before = load_now()
+            res["year"] = {**bench_year(pg, a.year_raw_machines), "load": [before, load_now()]}
             print(json.dumps(res["year"]), flush=True)
+        if a.no_load:
+            print(json.dumps(res, indent=1))
+            return 0
         db = pg.create_database()
         url = pg.url(db)
-        load = bench_load(pg, url, a.machines, a.days, a.backlog_days, Path(tmp))
+        before = load_now()
+        load = bench_load(pg, url, a.machines, a.days, a.backlog_days, Path(tmp),
+                          a.live_rate)
         res["load"] = {k: v for k, v in load.items() if k != "truth"}
+        res["load"]["load"] = [before, load_now()]
         print(json.dumps(res["load"]), flush=True)
         res["check"] = check(url, load["truth"], load["published"], load["counts"])
         print(json.dumps(res["check"]), flush=True)
-        res["reports"] = bench_reports(url, a.days)
+        before = load_now()
+        res["reports"] = {**bench_reports(url, a.days), "load": [before, load_now()]}
         print(json.dumps(res["reports"]), flush=True)
     res["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"
     print(json.dumps(res, indent=1))
