@@ -233,3 +233,46 @@ def test_oil_reports_shadow_cycles_as_their_own_mode_with_the_would_be_saving(
     text = capsys.readouterr().out
     assert "shadow 3" in text
     assert "m4 2026-12-01: 64.8 ml of 108.0 ml (60.0 % less) in 2 decided shadow cycles" in text
+
+
+def test_a_recorder_subscribes_again_after_the_broker_lost_its_session_and_acks_no_stale_ids(
+    broker: Broker, tmp_path: Path
+) -> None:
+    """The broker restarts without its sessions (no persistence) while a batch is held: the
+    held events are stored but not acknowledged on the new connection (their packet ids
+    belong to the lost one), and the recorder subscribes again, so what is published after
+    the restart is recorded too (before, it stayed connected and heard nothing)."""
+    import time
+
+    store = SqliteStore(str(tmp_path / "events.db"))
+    stop, ready, seen = threading.Event(), threading.Event(), threading.Semaphore(0)
+    result: dict[str, int] = {}
+    opts = BrokerOptions(url=f"mqtt://127.0.0.1:{broker.port}", client_id="rec-restart")
+
+    def go() -> None:
+        result.update(record(opts, store, group="g1", stop=stop, ready=ready, batch_s=2.0,
+                             on_event=lambda row, new: seen.release()))
+
+    thread = threading.Thread(target=go)
+    thread.start()
+    try:
+        assert ready.wait(20)
+        publish_events(broker.port, EVENTS[:3])  # held: the batch waits 2 s
+        broker.stop()
+        broker.start()
+        later = EVENTS[3:]
+        deadline = time.monotonic() + 20
+        got = 0
+        while got < len(EVENTS) and time.monotonic() < deadline:
+            if got >= 3:  # the held batch is in: publish the rest until it arrives
+                publish_events(broker.port, later)
+            got += seen.acquire(timeout=1.0)
+            while seen.acquire(blocking=False):
+                got += 1
+        assert got >= len(EVENTS), f"{got} of {len(EVENTS)} recorded"
+    finally:
+        stop.set()
+        thread.join(10)
+        store.close()
+    assert result["stored"] == len(EVENTS)
+    assert result["stale"] == 3  # stored, not acknowledged on the new connection

@@ -66,6 +66,8 @@ class BrokerOptions:
 
 
 MessageHandler = Callable[[mqtt.MQTTMessage], None]
+# with_generation=True: also the number of the connection the message came on
+GenerationHandler = Callable[[mqtt.MQTTMessage, int], None]
 
 
 class FleetClient:
@@ -74,15 +76,22 @@ class FleetClient:
     def __init__(
         self,
         opts: BrokerOptions,
-        on_message: MessageHandler | None = None,
+        on_message: MessageHandler | GenerationHandler | None = None,
         *,
         clean_start: bool = True,
         session_expiry_s: int = 0,
         manual_ack: bool = False,
         receive_maximum: int | None = None,
+        with_generation: bool = False,
     ) -> None:
         self.opts = opts
         self._on_message = on_message
+        self._with_generation = with_generation
+        # paho reconnects by itself; each lost connection starts a new generation, and a
+        # message is acknowledged only on the connection it came on (see ack())
+        self.generation = 0
+        self._ack_lock = threading.RLock()
+        self._subscriptions: list[tuple[str, int]] = []
         self._connected = threading.Event()
         self._failure: str | None = None
         self._suback = threading.Event()
@@ -105,6 +114,7 @@ class FleetClient:
         self._client.on_connect = self._connect_cb
         self._client.on_message = self._message_cb
         self._client.on_subscribe = self._subscribe_cb
+        self._client.on_disconnect = self._disconnect_cb
         props = Properties(PacketTypes.CONNECT)
         props.SessionExpiryInterval = session_expiry_s
         if receive_maximum is not None:
@@ -124,15 +134,29 @@ class FleetClient:
     def _connect_cb(self, c: Any, u: Any, flags: Any, rc: Any, props: Any) -> None:
         if rc.is_failure:
             self._failure = str(rc)
+        elif self._connected.is_set() and not getattr(flags, "session_present", False):
+            # paho reconnected to a broker that no longer holds our session (restarted
+            # without saving it): without subscribing again we would hear nothing, and say
+            # nothing about it
+            for topic, qos in self._subscriptions:
+                self._client.subscribe(topic, qos=qos)
         self._connected.set()
+
+    def _disconnect_cb(self, c: Any, u: Any, flags: Any, rc: Any, props: Any) -> None:
+        with self._ack_lock:
+            self.generation += 1
 
     def _subscribe_cb(self, c: Any, u: Any, mid: Any, codes: Any, props: Any) -> None:
         self._suback_codes = list(codes)
         self._suback.set()
 
     def _message_cb(self, c: Any, u: Any, msg: mqtt.MQTTMessage) -> None:
-        if self._on_message is not None:
-            self._on_message(msg)
+        if self._on_message is None:
+            return
+        if self._with_generation:
+            self._on_message(msg, self.generation)  # type: ignore[call-arg]
+        else:
+            self._on_message(msg)  # type: ignore[call-arg]
 
     def subscribe(self, topic: str, qos: int = 1) -> None:
         self._suback.clear()
@@ -142,10 +166,19 @@ class FleetClient:
         bad = [c for c in self._suback_codes if getattr(c, "is_failure", False)]
         if bad:
             raise GuidelubeError(f"broker refused the subscription to {topic}: {bad[0]}")
+        self._subscriptions.append((topic, qos))
 
-    def ack(self, mid: int, qos: int) -> None:
-        """Acknowledge a message received with manual_ack (after it was stored)."""
-        self._client.ack(mid, qos)
+    def ack(self, mid: int, qos: int, generation: int | None = None) -> bool:
+        """Acknowledge a message received with manual_ack (after it was stored); False, and
+        nothing sent, for a message of an earlier connection: its packet id means nothing
+        on this one (a broker that kept the session sends the message again, with that id,
+        and its copy is acknowledged when stored; one that lost the session may have given
+        the id to a message not stored yet)."""
+        with self._ack_lock:
+            if generation is not None and generation != self.generation:
+                return False
+            self._client.ack(mid, qos)
+            return True
 
     def publish(
         self,

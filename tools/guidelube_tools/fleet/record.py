@@ -8,7 +8,10 @@ while it was down are delivered when it comes back.
 A batch is committed when it holds `batch_size` messages or when its first message is
 `batch_s` old, whichever comes first; its messages are acknowledged (PUBACK, paho's manual
 ack) only after the commit, so a recorder that dies or loses its database mid-batch leaves
-them with the broker, which delivers them again. Events are at-least-once: the store keys
+them with the broker, which delivers them again. A message is acknowledged only on the
+connection it came on: after paho reconnects, a held batch's packet ids belong to the lost
+connection (the broker sends those messages again, or, when it lost the session, may give
+the ids to new messages); and a broker that lost the session is subscribed to again. Events are at-least-once: the store keys
 them by event id and event time and ignores a duplicate (see fleet.store), which also makes
 two recorders writing the same event harmless.
 """
@@ -185,6 +188,7 @@ class Received:
     qos: int
     topic: str
     payload: bytes
+    generation: int  # the connection it came on (FleetClient.ack)
 
 
 class _Counts(dict[str, int]):
@@ -212,17 +216,20 @@ def record(
 ) -> dict[str, int]:
     """Record until max_events events arrived (stored or duplicates), duration_s passed, or
     stop is set; the last partial batch is committed (and acknowledged) before returning.
-    Returns the counts: stored, duplicates, ignored, telemetry, states, batches."""
+    Returns the counts: stored, duplicates, ignored, telemetry, states, batches, stale (stored
+    but not acknowledged: received on a connection that was lost before their commit)."""
     inbox: queue.Queue[Received] = queue.Queue()
 
-    def on_message(msg: mqtt.MQTTMessage) -> None:
-        inbox.put(Received(msg.mid, msg.qos, msg.topic, bytes(msg.payload)))
+    def on_message(msg: mqtt.MQTTMessage, generation: int) -> None:
+        inbox.put(Received(msg.mid, msg.qos, msg.topic, bytes(msg.payload), generation))
 
     stop = stop or threading.Event()
     opts = replace(opts, client_id=opts.client_id or f"guidelube-recorder-{group}")
     client = FleetClient(opts, on_message, clean_start=False, session_expiry_s=7 * 86400,
-                         manual_ack=True, receive_maximum=min(65535, 2 * batch_size))
-    counts = _Counts(stored=0, duplicates=0, ignored=0, telemetry=0, states=0, batches=0)
+                         manual_ack=True, receive_maximum=min(65535, 2 * batch_size),
+                         with_generation=True)
+    counts = _Counts(stored=0, duplicates=0, ignored=0, telemetry=0, states=0, batches=0,
+                     stale=0)
     payload_mode = store.settings.get("payload", "compact")
     pending: list[Received] = []
 
@@ -251,8 +258,8 @@ def record(
                 f"{first} (none acknowledged: the broker delivers them again)"
             ) from None
         for m in pending:
-            if m.qos:
-                client.ack(m.mid, m.qos)
+            if m.qos and not client.ack(m.mid, m.qos, m.generation):
+                counts["stale"] += 1  # stored; the broker sends it again or lost it
         new = set(written.new_event_ids)
         counts["stored"] += len(new)
         counts["duplicates"] += len(batch.events) - len(new)
