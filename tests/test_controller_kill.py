@@ -100,6 +100,7 @@ def test_kill_9_at_random_moments_never_loses_doubles_or_rewinds(tmp_path):
     log = (tmp_path / "controller.log").open("w")
     kills_on = kills_off = 0
     last_total = (0.0, 0)
+    starts_before = 0
     startup_s: list[float] = []
     proc = None
     try:
@@ -118,8 +119,11 @@ def test_kill_9_at_random_moments_never_loses_doubles_or_rewinds(tmp_path):
                 startup_s.append(time.monotonic() - t0)
                 early = False
                 # start-up has switched the relay OFF before anything else, even when the
-                # killed process left it ON and the restored cycle is still pumping
-                assert sim.served()["pump_relay"] is False, f"restart {k}: relay ON at ready"
+                # killed process left it ON and the restored cycle is still pumping (the
+                # first tick after READY may already have resumed that phase: then the
+                # relay went OFF and ON again, a new pump start)
+                assert sim.served()["pump_relay"] is False or \
+                    sim.state()["pump_starts"] > starts_before, f"restart {k}: relay ON at ready"
             if early:
                 pass
             elif k % 3 == 1:
@@ -134,6 +138,7 @@ def test_kill_9_at_random_moments_never_loses_doubles_or_rewinds(tmp_path):
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(timeout=10)
             proc = None
+            starts_before = sim.state()["pump_starts"]
             _drain(sock)
             kills_on += pumping
             kills_off += not pumping
@@ -169,9 +174,13 @@ def test_kill_9_at_random_moments_never_loses_doubles_or_rewinds(tmp_path):
     assert f["total"][1] == len(closed)
     assert f["total"][0] == pytest.approx(sum(c[5] for c in closed))
     assert f["per_mode"] == pytest.approx(f["total"][0])
-    # never pumped twice: each cycle starts after the previous one's pump time and pause
+    # never pumped twice: each cycle starts after the previous one's pump time and pause;
+    # after a phase a kill cut short (recorded with what the relay did, `aborted`) the
+    # pause is the delivered fraction of it (no full pause after oil that never came)
     for a, b in zip(closed, closed[1:], strict=False):
-        assert b[1] >= a[1] + a[4] + PAUSE_S - 1e-6, (a, b)
+        pri_s, on_s = a[3], a[4]
+        share = 1.0 if a[2] == "completed" else min(1.0, on_s / pri_s)
+        assert b[1] >= a[1] + min(on_s, pri_s) + PAUSE_S * share - 1e-6, (a, b)
     assert len(cycles) >= 10
     conn = sqlite3.connect(str(db))
     codes = {r[0] for r in conn.execute("SELECT code FROM alarms")}

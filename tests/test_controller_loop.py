@@ -326,7 +326,10 @@ def test_restart_resumes_the_remaining_pump_time_and_never_doubles_a_cycle(tmp_p
         r2.run_for(15)
         cycles = r2.cycles()
         assert len(cycles) == 1 and cycles[0]["status"] == "completed"
-        assert cycles[0]["oil_ml"] == pytest.approx(36.0)
+        # oil is what the relay did: confirmed ON 0-9 s (the last poll before the kill,
+        # stored then) and 10-20 s after the restart; the second after the last poll no
+        # process saw
+        assert cycles[0]["oil_ml"] == pytest.approx(19.0 * 1.8)
         assert r2.store.counters()["total"]["all"]["cycles"] == 1
     finally:
         r2.close()

@@ -38,11 +38,12 @@ class SimRig:
         self.ctl.start()
 
     def run_for(self, seconds: float) -> None:
+        # as Controller.run ticks: every poll period, and at a pump phase's planned end
         end = self.clock.time() + seconds
-        period = self.cfg.controller.poll_period_s
         while self.clock.time() < end:
+            t0 = self.clock.monotonic()
             self.ctl.step()
-            self.clock.advance(period)
+            self.clock.advance(self.ctl.next_tick_s(t0))
 
     def cycles(self):
         return list(reversed(self.store.cycles(limit=100_000)))

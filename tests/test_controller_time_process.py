@@ -91,11 +91,14 @@ def test_a_step_back_of_an_hour_while_pumping_ends_the_pump_on_time(machine):
     sim, cfg, origin, db = machine
     proc = _run(cfg, origin, 60.0, steps=("12:-3600",))  # the pump runs from ~2 s to ~32 s
     cycles = _cycles(db)
-    assert [(c[3], c[4]) for c in cycles] == [("completed", ON_S)]
+    assert [c[3] for c in cycles] == ["completed"]
     st = sim.state()
     assert st["pump_starts"] == 1
     # the simulator times the relay by when the writes reach it: x50 makes 20 ms 1 s
     assert abs(st["pump_on_time_s"] - ON_S) <= SLACK_S
+    # the record is the relay's confirmed ON time (not the plan), on the monotonic clock:
+    # the step of an hour is in neither
+    assert abs(cycles[0][4] - st["pump_on_time_s"]) <= 2 * POLL_S, (cycles, st)
     assert not sim.served()["pump_relay"]
     assert "wall clock stepped" in proc.stderr
 

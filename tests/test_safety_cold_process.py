@@ -57,33 +57,39 @@ def _recorded(db) -> tuple[float, float]:
     return float(rows[0][0]), float(rows[0][1])
 
 
-@pytest.mark.xfail(reason="open: a pump phase resumed after a SIGKILL keeps the cycle's own "
-                   "count (the plan), not the oil the pump delivered: the killed process's "
-                   "confirmed ON time is not stored, and the module's watchdog tail after "
-                   "the kill is unknown to both processes", strict=False)
 def test_a_restart_in_the_middle_of_a_pump_phase_records_what_the_pump_delivered(
         tmp_path, origin):
     """SIGKILL with the relay ON, then a restart on the same state: the recorded ON time
-    and oil over both runs are the simulated pump's (within a poll a phase, plus the
-    watchdog's tail after the kill), never the plan counted twice nor a phase lost."""
+    and oil over both runs are the relay's confirmed ON time (the killed process stored its
+    phase's at every poll), never the plan counted for a phase the kill cut short.
+
+    What no process saw is not recorded: after the kill the relay stays ON until the
+    module's watchdog drops it (at most watchdog_timeout_s after the box's last feed, plus
+    the poll since the last stored figure), and the new process starts after it and finds
+    it OFF. That tail is the one difference allowed between the records and the pump
+    (counting watchdog_timeout_s instead would be oil that never came after a power cut,
+    which stops the pump with the box). Everything else is within 2 %."""
     db = tmp_path / "state.db"
     sim = Sim(origin, speed=SLOW)
     run = None
+    poll_s, watchdog_s = 1.0, 5.0
     try:
-        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
+        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": poll_s,
                                                            "mode": "ordinary"},
                            control={"ordinary_on_s": 20.0, "ordinary_off_s": 40.0},
                            pump={"min_off_s": 5.0},
-                           io={"devices": {"pump": {"watchdog_timeout_s": 5.0}}})
+                           io={"devices": {"pump": {"watchdog_timeout_s": watchdog_s}}})
         run = Run(cfg, origin, speed=SLOW)
         wait_for(sim, lambda s: s["values"]["pump_relay"], machine_s=300.0, run=run)
         wait_machine(sim, 6.0)
         run.proc.kill()
         run.proc.communicate(timeout=30)
+        # the module's watchdog drops the relay; the pump's ON time up to then is the
+        # killed run's delivery, the confirmed part and the tail
+        killed = wait_for(sim, lambda s: not s["values"]["pump_relay"], machine_s=60.0)
         run = Run(cfg, origin, speed=SLOW)
-        # two more whole cycles after the restart
-        st0 = sim.state()
-        wait_for(sim, lambda s: s["pump_starts"] >= st0["pump_starts"] + 2
+        # the cut phase resumed, and one more whole cycle
+        wait_for(sim, lambda s: s["pump_starts"] >= killed["pump_starts"] + 2
                  and not s["values"]["pump_relay"], machine_s=400.0, run=run, wall_cap_s=240)
         wait_machine(sim, 5.0)
         rc, err = run.stop()
@@ -94,14 +100,26 @@ def test_a_restart_in_the_middle_of_a_pump_phase_records_what_the_pump_delivered
             run.stop()
         sim.stop()
     assert rc == 0, err[-2000:]
+    from safety_process_support import db_rows
+
     on_s, oil = _recorded(db)
     pumped_s, drained = st["pump_on_time_s"], st["oil_drained_ml"]
-    starts = st["pump_starts"]
-    # the relay is switched at polls (1 s) and the killed run's tail is the watchdog's 5 s
-    slack_s = 2.0 * starts + 5.0
-    assert on_s <= pumped_s + 2.0 * starts, (on_s, pumped_s, starts)  # nothing not delivered
-    assert on_s >= pumped_s - slack_s, (on_s, pumped_s, starts)  # no phase lost
-    assert oil <= drained * 1.02 + 2.0 * starts * 1.8, (oil, drained)
+    rows = db_rows(db, "SELECT cycle_no, status, on_s FROM cycles ORDER BY cycle_no")
+    assert [r[:2] for r in rows] == [(1, "aborted"), (2, "completed")], rows
+    # the killed run delivered about 6 s and the watchdog's tail; the resumed part, what
+    # the kill and the restart left of the phase's 20 s
+    killed_s = killed["pump_on_time_s"]
+    tail_max_s = watchdog_s + poll_s
+    switching_s = 0.5 * st["pump_starts"]  # a Modbus round trip per switch, x5 clock
+    assert on_s <= pumped_s + switching_s, (on_s, pumped_s, rows)  # nothing not delivered
+    assert on_s >= pumped_s - tail_max_s - switching_s, (on_s, pumped_s, killed_s, rows)
+    assert rows[0][2] >= killed_s - tail_max_s - switching_s, (rows, killed_s)
+    # the oil: the relay's figure at the pump's flow, within 2 % of what it drained
+    # beside the tail
+    assert oil <= drained * 1.02, (oil, drained)
+    assert oil >= (drained - tail_max_s * 1.8) * 0.98, (oil, drained)
+    codes = {r[0] for r in db_rows(db, "SELECT code FROM alarms")}
+    assert "pump_shortened" in codes, codes  # the cut phase is alarmed as delivered less
 
 
 def test_a_controller_stopped_mid_pump_records_only_the_oil_until_the_watchdog_dropped(

@@ -244,3 +244,63 @@ def test_a_slow_cycle_record_before_the_pump_goes_on_is_not_a_shortened_phase(tm
         assert cycles and cycles[-1]["status"] == "completed"
     finally:
         ctl.close()
+
+
+# -- oil is what the relay did: every recorded phase, also one a restart cut in two ----------
+def _ordinary(tmp_path, on_s: float, poll_s: float):
+    return base_config(tmp_path, control={"ordinary_on_s": on_s, "ordinary_off_s": 300.0},
+                       controller={"mode": "ordinary", "poll_period_s": poll_s},
+                       pump={"max_on_s": 60.0, "min_off_s": 0.0})
+
+
+def test_a_phase_that_ends_a_poll_after_its_plan_records_the_relays_on_time(tmp_path):
+    # a phase ends at the first poll after its planned end: a 10 s phase polled every 3 s
+    # keeps the relay ON 12 s, and the record said 10 s (the plan), 3.6 ml short
+    cfg = _ordinary(tmp_path, 10.0, 3.0)
+    clock = SimulatedClock(1_800_000_000.0)
+    io = ScriptedMachine(clock)
+    ctl, store = _controller(cfg, clock, io)
+    try:
+        for _ in range(6):
+            ctl.step()
+            clock.advance(3.0)
+        [c] = store.cycles(limit=5)
+        pumped = [t for t, name, on in io.writes if name == "pump_relay"]
+        assert c["status"] == "completed" and len(pumped) >= 3  # OFF, ON, OFF
+        relay_on_s = pumped[2] - pumped[1]
+        assert abs(relay_on_s - 12.0) < 1e-6
+        assert abs(c["on_s"] - relay_on_s) < 1e-6, c
+        assert abs(c["oil_ml"] - relay_on_s * 1.8) < 1e-6, c
+    finally:
+        ctl.close()
+
+
+def test_a_restart_mid_phase_records_what_the_relay_did_before_and_after_it(tmp_path):
+    # killed 5 s into a 20 s phase (the relay is dropped by the module's watchdog), down
+    # 10 s, resumed for the 5 s left: the relay was confirmed ON 5 s + 5 s. The record said
+    # 20 s (the plan): the killed process's confirmed ON time was never stored
+    cfg = _ordinary(tmp_path, 20.0, 1.0)
+    clock = SimulatedClock(1_800_000_000.0)
+    io = ScriptedMachine(clock)
+    ctl, store = _controller(cfg, clock, io)
+    for _ in range(6):  # polls at 0..5 s, the relay ON from 0 s
+        ctl.step()
+        clock.advance(1.0)
+    assert io.coils["pump_relay"] is True
+    ctl.relay._stop.set()  # SIGKILL: no shutdown path, no OFF written
+    io.coils["pump_relay"] = False  # the module's watchdog drops it
+    clock.advance(9.0)
+    io2 = ScriptedMachine(clock)
+    ctl2, store2 = _controller(cfg, clock, io2)
+    try:
+        for _ in range(10):
+            ctl2.step()
+            clock.advance(1.0)
+        [c] = store2.cycles(limit=5)
+        assert c["status"] == "aborted", c  # delivered 10 s of a 20 s phase
+        assert abs(c["on_s"] - 10.0) < 1e-6, c
+        assert abs(c["oil_ml"] - 18.0) < 1e-6, c
+        assert "pump_shortened" in store2.active_codes()
+    finally:
+        ctl2.close()
+        store.close()

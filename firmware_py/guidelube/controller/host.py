@@ -18,10 +18,14 @@ from guidelube.controller import reporting
 from guidelube.controller.safety import (
     SENSOR_CURRENT,
     WATCHDOG_ALARM,
+    PhaseLedger,
     judge_currents,
+    judge_delivery,
     judge_watchdogs,
     unjudged_restored,
 )
+from guidelube.core.control_law import oil_ml
+from guidelube.core.cycle import CycleState, Phase, Transition
 from guidelube.signals import SignalView
 from guidelube.state import local_day, reservoir_forecast
 
@@ -37,6 +41,50 @@ class SafetyChecks(Base):
     """The safety rules each tick applies (docs/controller.md, Safety rules)."""
 
     _restored_alarms: set[str]  # the controller's: alarms active before the restart
+    _ledger_at: PhaseLedger | None  # the controller's: the pump phase's delivery ledger
+
+    # -- oil is what the relay did -------------------------------------------------------
+    def phase_delivered_s(self, cycle: CycleState) -> float | None:
+        """The relay's confirmed ON seconds so far in `cycle`'s pump phase (None: not
+        pumping, or not a phase this process keeps the ledger of)."""
+        led = self._ledger_at
+        if cycle.phase is not Phase.PUMPING or led is None or led.cycle_no != cycle.cycle_no:
+            return None
+        return led.delivered(self.relay.delivered_s())
+
+    def _save_delivery(self) -> None:
+        """At every poll of a pump phase in which the relay's confirmed ON time grew, it is
+        stored with the cycle state (one commit), so that a restart in the phase records
+        what the relay did before it (up to its last poll), not the plan. Not while storage
+        fails (the kept writes would grow by one a poll)."""
+        led = self._ledger_at
+        if (led is None or not self.cycle.pump_on or self.store.write_error is not None
+                or led.cycle_no != self.cycle.state.cycle_no
+                or not led.save_due(self.relay.delivered_s())):
+            return
+        led.saved_s = led.delivered(self.relay.delivered_s())
+        self.save_state()
+
+    def _delivered(self, t: Transition, now: float) -> Transition:
+        """Oil is what the relay did (controller/safety.py): the phase's ON time and oil
+        are the relay guard's confirmed ON time in it (also what an earlier process stored
+        of a phase a restart cut in two), never the cycle's count or the plan; less than
+        the plan by more than a poll is recorded `aborted` with the true figure, alarmed,
+        and the pause after it shortened. A phase without a ledger (resumed from a state
+        that did not store its delivery) keeps the cycle's count."""
+        led = self._ledger_at
+        if led is None or led.cycle_no != t.cycle_no or t.decision is None:
+            return t
+        delivered = led.delivered(self.relay.delivered_s())
+        v = judge_delivery(t.on_s, delivered, pause_s=t.decision.pause_s,
+                           min_off_s=self.cfg.pump.min_off_s,
+                           tolerance_s=led.tolerance_s(self.cfg.controller.poll_period_s))
+        out = replace(t, on_s=v.on_s, oil_ml=oil_ml(v.on_s, self.cfg.control.pump_flow_ml_min))
+        if v.alarm is None:
+            return out
+        self.store.raise_alarm(v.alarm, v.message, now)
+        self.cycle.shorten_pause(v.pause_s)
+        return replace(out, kind="cycle_aborted", detail=t.detail or v.message)
 
     def _evidence_of_work(self, view: SignalView, now: float) -> SignalView:
         """Evidence of work beats evidence of rest (controller/safety.py): a feed-axis

@@ -48,10 +48,7 @@ from guidelube.controller.observation import MachineObserver
 from guidelube.controller.outputs import AlarmOutput, MachineIO, Publisher, PumpDriver
 from guidelube.controller.persistence import CyclePersistence
 from guidelube.controller.records import CycleRecorder
-from guidelube.controller.safety import (
-    PhaseLedger,
-    judge_delivery,
-)
+from guidelube.controller.safety import PhaseLedger
 from guidelube.controller.sdnotify import SdNotifier
 from guidelube.controller.shutdown import Shutdown
 from guidelube.controller.supervisors import (
@@ -61,7 +58,7 @@ from guidelube.controller.supervisors import (
     PressureSupervisor,
     build_supervisors,
 )
-from guidelube.core.control_law import oil_ml, ordinary_decision
+from guidelube.core.control_law import ordinary_decision
 from guidelube.core.cycle import CycleState, LubricationCycle, Phase, Transition
 from guidelube.errors import InputError
 from guidelube.signals import Reading, SignalView
@@ -175,6 +172,10 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         if restored.cycle is not None:
             self._fault_cause, self.job = restored.fault_cause, restored.job
             self.cycle = LubricationCycle(self.cfg.control, restored.cycle)
+            if restored.delivered_s is not None:  # a pump phase a restart cut in two
+                mono = self.clock.monotonic()
+                self._ledger_at = PhaseLedger(restored.cycle.cycle_no, self.relay.delivered_s(),
+                                              mono, mono, before_s=restored.delivered_s)
             # a pump phase resumed after a restart runs for what is left of it; the
             # pressure supervisor does not judge that fragment (shorter than the build-up)
             self.persistence.repair_open_cycles(now, restored.cycle, self._state_dict)
@@ -189,9 +190,10 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         return self.shutdown.run("close")
 
     def _state_dict(self, cycle: CycleState | None = None) -> dict[str, Any]:
-        return self.persistence.state_dict(cycle or self.cycle.state,
-                                           fault_cause=self._fault_cause, job=self.job,
-                                           mode=self.mode)
+        cycle = cycle or self.cycle.state
+        return self.persistence.state_dict(cycle, fault_cause=self._fault_cause, job=self.job,
+                                           mode=self.mode,
+                                           delivered_s=self.phase_delivered_s(cycle))
 
     def save_state(self) -> None:
         self.store.save_cycle_state(self._state_dict(), self.clock.time())
@@ -207,7 +209,6 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         every cycle it pumped; a signal stops at once."""
         if not self._started:
             self.start()
-        period = self.cfg.controller.poll_period_s
         end_mono = self.clock.monotonic() + for_s if for_s is not None else None
         finishing_since: float | None = None
         try:
@@ -224,9 +225,21 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
                     if (not self.cycle.pump_on or self.clock.monotonic() - finishing_since
                             > self.cfg.pump.max_on_s):
                         break
-                self._wait(max(0.0, period - (self.clock.monotonic() - t0)))
+                self._wait(self.next_tick_s(t0))
         finally:
             self.close()
+
+    def next_tick_s(self, tick_started: float) -> float:
+        """Seconds until the next tick: the rest of the poll period since `tick_started`
+        (monotonic), or the pump phase's planned end when that comes first, so the relay
+        goes OFF at the end of its phase, not up to a poll after it (oil is what the relay
+        did: that poll was recorded oil)."""
+        mono = self.clock.monotonic()
+        wait = self.cfg.controller.poll_period_s - (mono - tick_started)
+        until = self.cycle.state.until
+        if self.cycle.pump_on and until is not None:
+            wait = min(wait, until - mono)
+        return max(0.0, wait)
 
     def _wait(self, seconds: float) -> None:
         """Sleep for the poll period, but wake at once for SIGTERM: with a long poll period
@@ -279,6 +292,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             run_command(self, cmd)  # never raises: a failing command is an error reply
         self._cycle_tick(now)
         self._drive_pump(now)
+        self._save_delivery()
         self.persistence.check_storage(now)
         self._judge_restored(now)
         self.alarm_output.update(bool(self.store.active_codes()), self.signals)
@@ -424,31 +438,11 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
                 for rule in self.supervisors.rules:
                     rule.pump_started(poll, self)
             elif t.kind in ("cycle_completed", "cycle_aborted"):
+                if not self.cycle.pump_on:
+                    self.relay.request(False)  # OFF first: the record is what it delivered
                 self._end_cycle(self._delivered(t, now), now, between)
             elif t.kind != "skipped":
                 self.save_state()
-
-    def _delivered(self, t: Transition, now: float) -> Transition:
-        """Oil is what the relay did (controller/safety.py): the phase's ON time and oil
-        are the relay guard's confirmed ON time since the phase started in this process,
-        when that is less than the cycle's own count by more than a poll (the module
-        dropped the relay while the loop stalled, the guard refused or cut it): recorded
-        `aborted` with the true figure, alarmed, and the pause after it shortened. A phase
-        resumed after a restart began in another process; its count stays the cycle's."""
-        start = self._ledger_at
-        if start is None or start.cycle_no != t.cycle_no or t.decision is None:
-            return t
-        delivered = self.relay.delivered_s() - start.delivered_s
-        v = judge_delivery(t.on_s, delivered, pause_s=t.decision.pause_s,
-                           min_off_s=self.cfg.pump.min_off_s,
-                           tolerance_s=start.tolerance_s(self.cfg.controller.poll_period_s))
-        if v.alarm is None:
-            return t
-        self.store.raise_alarm(v.alarm, v.message, now)
-        self.cycle.shorten_pause(v.pause_s)
-        return replace(t, kind="cycle_aborted", on_s=v.on_s,
-                       oil_ml=oil_ml(v.on_s, self.cfg.control.pump_flow_ml_min),
-                       detail=t.detail or v.message)
 
     def _end_cycle(self, t: Transition, now: float, between: CycleState | None = None) -> None:
         self.recorder.end(t, run_mode=self.mode, cycle_state=self._state_dict(between))

@@ -35,6 +35,9 @@ class Restored:
     cycle: CycleState | None = None
     fault_cause: str | None = None
     job: dict[str, float] | None = None
+    # the relay's confirmed ON seconds in the pump phase being resumed, as stored by the
+    # process before (None: not stored, a state from a guidelube that did not store it)
+    delivered_s: float | None = None
 
 
 class CyclePersistence:
@@ -48,9 +51,12 @@ class CyclePersistence:
         self.supervisors = supervisors
 
     def state_dict(self, cycle: CycleState, *, fault_cause: str | None,
-                   job: dict[str, float] | None, mode: str) -> dict[str, Any]:
+                   job: dict[str, float] | None, mode: str,
+                   delivered_s: float | None = None) -> dict[str, Any]:
         """What survives a restart, as of now: `cycle` is the cycle state to store (a
-        cycle the machine has started but not yet recorded is not stored)."""
+        cycle the machine has started but not yet recorded is not stored); `delivered_s`
+        the relay's confirmed ON seconds so far in its pump phase (oil is what the relay
+        did: a restart in the phase records them, not the plan)."""
         mono = self.clock.monotonic()
         idle = self.supervisors.idle
         last = idle.last_lube_at
@@ -65,7 +71,23 @@ class CyclePersistence:
             if saved is not None:
                 state[rule.name] = saved
         state.update(fault_cause=fault_cause, job=job, mode=mode)
+        if cycle.phase is Phase.PUMPING and delivered_s is not None:
+            state["phase_delivered"] = {"cycle_no": cycle.cycle_no,
+                                        "delivered_s": max(0.0, float(delivered_s))}
         return state
+
+    @staticmethod
+    def _delivered(data: Mapping[str, Any], state: CycleState) -> float | None:
+        """The stored confirmed ON seconds of the pump phase `state` resumes, clamped to
+        the phase's length (a damaged file cannot add oil); None when not stored."""
+        got = data.get("phase_delivered")
+        if state.phase is not Phase.PUMPING or not isinstance(got, dict) \
+                or got.get("cycle_no") != state.cycle_no or state.decision is None:
+            return None
+        v = got.get("delivered_s")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
+            return None
+        return min(float(v), state.decision.pri_s)
 
     def _elapsed_since_save(self, data: Mapping[str, Any], mono: float) -> float | None:
         """Monotonic seconds since the state was saved: known on the same boot only (the
@@ -130,7 +152,8 @@ class CyclePersistence:
             idle.moved_since_lube = bool(saved_idle.get("moved_since_lube", False))
         else:
             idle.last_lube_at = self._last_lube_mono(now, mono)
-        return Restored(state, fault_cause, dict(job) if isinstance(job, dict) else None)
+        return Restored(state, fault_cause, dict(job) if isinstance(job, dict) else None,
+                        self._delivered(data, state))
 
     def repair_open_cycles(self, now: float, state: CycleState,
                            snapshot: Callable[[], dict[str, Any]]) -> None:

@@ -90,19 +90,32 @@ class DeliveryVerdict:
 @dataclass
 class PhaseLedger:
     """Where the guard's ledger stood when a pump phase started in this process: the
-    phase's delivery is the ledger's growth since. `asked_mono` is when the loop first asked
-    the relay ON for it; the box's own work between the phase's start and that request
-    (its record written with fsync, which a scaled clock under load stretches past a poll)
-    is the box's latency, not the relay's shortfall, and is added to the tolerance."""
+    phase's delivery is the ledger's growth since, plus `before_s`, the relay's confirmed
+    ON time in this phase that an earlier process stored before it stopped (a phase a
+    restart cut in two). `asked_mono` is when the loop first asked the relay ON for it; the
+    box's own work between the phase's start and that request (its record written with
+    fsync, which a scaled clock under load stretches past a poll) is the box's latency, not
+    the relay's shortfall, and is added to the tolerance. `saved_s`: the figure last
+    stored."""
 
     cycle_no: int
     delivered_s: float
     started_mono: float
     asked_mono: float | None = None
+    before_s: float = 0.0
+    saved_s: float = 0.0
 
     def ask(self, mono: float) -> None:
         if self.asked_mono is None:
             self.asked_mono = mono
+
+    def delivered(self, ledger_s: float) -> float:
+        """The phase's confirmed ON seconds, given the guard's ledger now."""
+        return max(0.0, ledger_s - self.delivered_s) + self.before_s
+
+    def save_due(self, ledger_s: float) -> bool:
+        """Whether the phase's figure should be stored now: it grew since the last save."""
+        return self.delivered(ledger_s) > self.saved_s
 
     def tolerance_s(self, poll_period_s: float) -> float:
         lag = 0.0 if self.asked_mono is None else max(0.0, self.asked_mono - self.started_mono)

@@ -305,8 +305,10 @@ def live_row(sim_state: dict[str, Any] | None, db: dict[str, Any], opts: DemoOpt
 
 
 def level_results(cycles: list[dict[str, Any]], mode: str, control: Any) -> list[dict[str, Any]]:
-    """Per job's conditions, the steady decision: the last completed cycle there."""
-    from guidelube.core.control_law import ordinary_decision
+    """Per job's conditions, the steady decision: the last completed cycle there. `oil_ml`
+    is the decision's dose (PRI x flow, the source's table); `pumped_oil_ml` the record's,
+    what the relay did (its confirmed ON time: within a poll of the PRI)."""
+    from guidelube.core.control_law import oil_ml, ordinary_decision
 
     ordinary = ordinary_decision(control)
     groups: dict[tuple[float, float, float], list[dict[str, Any]]] = {}
@@ -326,8 +328,7 @@ def level_results(cycles: list[dict[str, Any]], mode: str, control: Any) -> list
                      if all(abs(a - b) < 1e-4 for a, b in zip((s, d, f), key, strict=True))),
                     f"job {i}")
         pri = float(basis["pri_s"])
-        oil = (float(basis["oil_ml"]) if "oil_ml" in basis and basis["oil_ml"] is not None
-               else float(last["oil_ml"]))
+        oil = oil_ml(pri, control.pump_flow_ml_min)
         inputs = last.get("inputs") or {}
         out.append({
             "level": int(level) if level is not None else i,
