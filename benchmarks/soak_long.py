@@ -2,7 +2,9 @@
 `./scripts/test` kills the controller (`guidelube run`, with and without MQTT) 50 times and
 the MQTT box harness 50 times; here 250 and 500 times, with no per-test timeout, and the
 same assertions (no event or cycle lost or doubled, counters never go backwards, the relay
-OFF at every start). Prints each test's outcome and wall time, and the run's CPU time.
+OFF at every start). The randomised 24 h shift with faults of every kind runs ten seeds
+instead of one (its per-poll invariants: tests/scenario_support.py). Prints each test's
+outcome and wall time, and the run's CPU time.
 
     .venv/bin/python benchmarks/soak_long.py [-- extra pytest arguments]
 """
@@ -22,6 +24,7 @@ SOAKS = [
     "tests/test_controller_kill.py",
     "tests/test_mqtt_run_process.py",
     "tests/test_mqtt_link.py::test_kill_minus_9_during_publishing_50_times_loses_no_event",
+    "tests/test_scenarios.py",
 ]
 
 
@@ -31,7 +34,7 @@ def main(argv: list[str]) -> int:
     start = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
-         "--timeout", "0", "--durations", "0", "-k", "kill", *SOAKS, *extra],
+         "--timeout", "0", "--durations", "0", "-k", "kill or random_faults", *SOAKS, *extra],
         cwd=REPO, env=env, capture_output=True, text=True)
     wall = time.monotonic() - start
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -18,9 +18,13 @@ The invariants (issue 9), each a list of violations (empty: held):
 - while the machine works (a job, not idle) or its motion is unknown, no gap between pump
   starts longer than the ordinary cycle plus one poll, except while the pump is in a
   latched, alarmed fault (or cannot be driven: its module does not reply);
-- every fault alarmed within its detection time (one poll after it becomes detectable);
+- every fault alarmed within its detection time (one poll after it becomes detectable),
+  with the alarm output ON at that poll;
 - the alarm output ON at every poll while any alarm is active (unless its module does not
   reply);
+- oil is what the relay did, at every poll: the recorded oil (the closed cycles' counters,
+  plus the open pump phase's confirmed ON time that a restart would record) is the
+  simulated pump's relay ON time at its flow within 2 % (and `OIL_SLACK_ML`);
 - the counters equal the sum of the cycle records;
 - a fault-free run raises no alarm.
 """
@@ -47,6 +51,9 @@ from guidelube_tools.sim.server import SimServer
 START = 1_800_000_000.0
 TOP_UP_BELOW_ML = 1200.0  # of the simulator's 4 l reservoir (its switch closes at 400 ml)
 SCENARIOS = Path(__file__).parent / "scenarios"
+# the oil check's absolute slack besides its 2 %: a relay the module dropped between two
+# polls ran up to a poll after the last poll that read it ON, which no record can know
+OIL_SLACK_ML = 0.0
 # a latched, alarmed pump fault: the pump is kept off (or cannot be trusted) on purpose
 PUMP_FAULT_CODES = {"pressure_not_reached", "relay_stuck", "relay_unconfirmed", "max_on_cut"}
 
@@ -178,6 +185,7 @@ class Result:
     cycles: list[dict[str, Any]]
     raised: set[str]
     polls: int
+    worst_oil_ml: float = 0.0  # the records' largest gap from the pump at any poll
 
 
 def run_scenario(sc: Scenario, tmp: Path) -> Result:
@@ -229,6 +237,10 @@ def _run(sc: Scenario, cfg: Any, clock: SimulatedClock, sim: SimServer, ctl: Con
     last_start: float | None = None
     must_since: float | None = None
     detect: dict[int, float] = {}  # fault index -> when it was seen alarmed
+    flow_ml_s = cfg.control.pump_flow_ml_min / 60.0
+    worst_oil = 0.0  # the largest gap seen between the records and the pump (ml)
+    oil_reports = 0
+    over_start = -1  # the pump start already reported as running past max_on_s + poll
     polls = 0
     while clock.time() < START + sc.duration_s:
         now = clock.time()
@@ -261,6 +273,12 @@ def _run(sc: Scenario, cfg: Any, clock: SimulatedClock, sim: SimServer, ctl: Con
         if on_since is not None and now - on_since > max_on:
             out.append(f"t={t:.0f}: relay ON for {now - on_since:.0f} s > max_on_s + poll")
             on_since = now  # one report per excess
+        # and as the pump itself counts it (its run since the relay last went ON, whoever
+        # switched it): never past max_on_s + one poll
+        pump = sim.machine.pump
+        if pump.relay_on and pump.run_s > max_on + 1e-6 and pump.starts != over_start:
+            over_start = pump.starts
+            out.append(f"t={t:.0f}: the pump has run {pump.run_s:.0f} s > max_on_s + poll")
         # no dry gap while working or motion unknown, except in a latched pump fault
         job, _ = sim.machine.job_at(now)
         working = job is not None and not job.idle
@@ -281,10 +299,25 @@ def _run(sc: Scenario, cfg: Any, clock: SimulatedClock, sim: SimServer, ctl: Con
         if codes and cfg.controller.signals.alarm_output and pump_reachable and \
                 not sim.machine.alarm_output:
             out.append(f"t={t:.0f}: alarm output OFF while {sorted(codes)} active")
-        # detection
+        # detection, with the alarm output ON at that poll
         for i, f in enumerate(sc.faults):
             if f.alarm and i not in detect and f.at_s <= t and f.alarm in codes:
                 detect[i] = t
+                if cfg.controller.signals.alarm_output and pump_reachable and \
+                        not sim.machine.alarm_output:
+                    out.append(f"t={t:.0f}: {f.alarm} raised with the alarm output OFF")
+        # oil is what the relay did: the records (and the open phase's confirmed ON time)
+        # against the pump's relay ON time, at every poll
+        recorded = float(store.conn.execute(
+            "SELECT COALESCE(SUM(oil_ml), 0) FROM counters WHERE scope = 'total'"
+        ).fetchone()[0])
+        recorded += (ctl.phase_delivered_s(ctl.cycle.state) or 0.0) * flow_ml_s
+        pumped = sim.machine.pump.on_time_s_total * flow_ml_s
+        worst_oil = max(worst_oil, abs(recorded - pumped))
+        if abs(recorded - pumped) > 0.02 * pumped + OIL_SLACK_ML + 1e-6 and oil_reports < 5:
+            oil_reports += 1
+            out.append(f"t={t:.0f}: recorded {recorded:.1f} ml, the pump delivered "
+                       f"{pumped:.1f} ml (more than 2 % apart)")
         clock.advance(poll)
     for i, f in enumerate(sc.faults):
         if f.alarm is None:
@@ -310,7 +343,7 @@ def _run(sc: Scenario, cfg: Any, clock: SimulatedClock, sim: SimServer, ctl: Con
     if abs(c["oil_ml"] - oil) > 1e-6 or c["cycles"] != sum(
             1 for x in cycles if x["status"] != "pumping"):
         out.append(f"counters {c} != sum of cycles ({oil} ml, {len(cycles)} cycles)")
-    return Result(out, cycles, raised, polls)
+    return Result(out, cycles, raised, polls, worst_oil)
 
 
 # -- a seeded 24-hour mixed shift ----------------------------------------------------------
@@ -363,7 +396,8 @@ def random_shift(seed: int, poll_s: float = 5.0) -> Scenario:
             start = schedule.next_boundary_s(start) + 60.0
             found = schedule.at(start)
         length = rng.uniform(900, 2400)
-        within = {"poll": 2 * poll_s, "debounce": 4 * poll_s,
+        # a fault the next poll can see is alarmed at that poll: within one poll of its start
+        within = {"poll": poll_s, "debounce": 4 * poll_s,
                   "cycle": 330.0 + 8.0 + 2 * poll_s, "": None}[latency]
         faults.append(FaultAt(spec, start, start + length, alarm, within))
         t = start + length + rng.uniform(1800, 3600)  # cleared, acknowledged, recovered

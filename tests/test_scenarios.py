@@ -59,14 +59,24 @@ def test_a_fault_free_24_hour_mixed_shift_raises_no_alarm_and_never_runs_dry(tmp
           f"{time.monotonic() - t0:.1f} s wall")
 
 
-# one seed in the suite (about 20 s); GUIDELUBE_SHIFT_SEEDS=1,2,3,... runs more
-SEEDS = [int(s) for s in os.environ.get("GUIDELUBE_SHIFT_SEEDS", "1").split(",") if s]
+# one seed in the suite (about 6 CPU s); GUIDELUBE_LONG=1 (benchmarks/soak_long.py) runs
+# ten, GUIDELUBE_SHIFT_SEEDS=1,2,3,... any
+SEEDS = [int(s) for s in os.environ.get(
+    "GUIDELUBE_SHIFT_SEEDS",
+    ",".join(map(str, range(1, 11))) if os.environ.get("GUIDELUBE_LONG") == "1" else "1",
+).split(",") if s]
 
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_a_24_hour_mixed_shift_with_random_faults_of_every_kind_keeps_the_invariants(
         tmp_path, seed):
+    """At every poll of 24 h (scenario_support's invariants): no gap between pump starts
+    longer than the ordinary cycle while the machine works, the relay (and the pump's own
+    run) never ON past max_on_s + a poll, each fault alarmed at the first poll that can see
+    it with the alarm output ON, and the recorded oil the pump's relay ON time within 2 %."""
     sc = random_shift(seed)
     result = run_scenario(sc, tmp_path)
     assert result.violations == [], (result.violations, [(f.spec, f.at_s) for f in sc.faults])
     assert {f.alarm for f in sc.faults if f.alarm} <= result.raised
+    print(f"seed {seed}: {len(result.cycles)} cycles, records at most "
+          f"{result.worst_oil_ml:.2f} ml from the pump at any poll")
