@@ -282,3 +282,99 @@ def test_building_an_evaluator_and_evaluating_imports_no_numpy() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# --- issue 29: evaluate's fast path gives what evaluate gave before it -----------------------
+
+from fis_evaluator_before import EvaluatorBefore  # noqa: E402
+from hypothesis import HealthCheck  # noqa: E402
+from test_fis_matlab import _mf, random_models  # noqa: E402
+
+
+@st.composite
+def _models_some_inputs_on_logs(draw: st.DrawFn) -> dict:
+    """random_models(), some inputs replaced by "log" inputs (range above 0, MFs drawn on
+    the ln of the range), and one in three made a one-rule grid of bells (the shape the
+    default set-up ships, which has a path of its own)."""
+    data = draw(random_models())
+    one_rule = draw(st.integers(0, 2)) == 0
+    for i, inp in enumerate(data["inputs"]):
+        lo, hi = inp["range"]
+        if draw(st.booleans()):
+            lo = draw(st.floats(-3.0, 3.0))
+            hi = lo + draw(st.floats(0.1, 4.0))
+            inp["range"] = [math.exp(lo), math.exp(hi)]
+            inp["transform"] = "log"
+            inp["mfs"] = [draw(_mf(lo, hi, f"in{i + 1}mf{j + 1}")) for j in range(len(inp["mfs"]))]
+        if one_rule:
+            span = hi - lo
+            inp["mfs"] = [{"name": "mf1", "type": "gbellmf", "params": [
+                span * draw(st.floats(0.05, 1.0)), draw(st.floats(0.5, 4.0)),
+                lo + span * draw(st.floats(0.0, 1.0))]}]
+    if one_rule:
+        width = len(data["inputs"]) + 1 if data["order"] == 1 else 1
+        data["and_method"] = "prod"
+        data["rules"] = {"grid": True, "consequents": [
+            draw(st.lists(st.floats(-1e3, 1e3), min_size=width, max_size=width))]}
+    return data
+
+
+def _one_value(rng: np.random.Generator, lo: float, hi: float) -> object:
+    kind = rng.integers(0, 14)
+    if kind < 2:
+        return float(rng.uniform(lo, hi))
+    return [lo, hi, lo - (hi - lo) * rng.uniform(0.0, 2.0), hi + (hi - lo) * rng.uniform(0.0, 2.0),
+            math.nan, -math.inf, str(float(rng.uniform(lo, hi))), "speed", None, True,
+            10**400, np.float64(rng.uniform(lo, hi))][kind - 2]
+
+
+def _outcome(ev: object, values: object) -> object:
+    try:
+        return ev.evaluate(values)  # type: ignore[attr-defined]
+    except Exception as exc:  # what it raises is part of the behaviour compared
+        return (type(exc), str(exc))
+
+
+def _assert_evaluates_as_before(model: FisModel, rng: np.random.Generator, rows: int) -> None:
+    """Samples in range, out of range, on the bounds, not finite, not numbers, as lists,
+    tuples, mappings and of the wrong length: the same result or the same error."""
+    new, old = Evaluator(model), EvaluatorBefore(model)
+    names = list(model.input_names)
+    for _ in range(rows):
+        row = [_one_value(rng, *i.range) if rng.random() < 0.3 else float(rng.uniform(*i.range))
+               for i in model.inputs]
+        shape = rng.integers(0, 6)
+        if shape == 0:
+            values: object = tuple(row)
+        elif shape == 1:
+            values = dict(zip(names, row, strict=True))
+        elif shape == 2:
+            values = row[:-1] if rng.random() < 0.5 else [*row, 1.0]
+        else:
+            values = row
+        got, want = _outcome(new, values), _outcome(old, values)
+        if isinstance(want, tuple) and len(want) == 2:  # raised: the same error, same words
+            assert got == want, values
+            continue
+        assert len(got) == 4, (values, got)  # a result (the reference's own FisResult class)
+        assert math.isclose(got.value, want.value, rel_tol=1e-15, abs_tol=0.0), values
+        assert math.isclose(got.firing_total, want.firing_total, rel_tol=1e-15), values
+        assert (got.extrapolated, got.clamped) == (want.extrapolated, want.clamped), values
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=_models_some_inputs_on_logs(), seed=st.integers(0, 2**16))
+def test_evaluate_returns_and_raises_what_it_did_before_its_fast_path(data: dict,
+                                                                       seed: int) -> None:
+    _assert_evaluates_as_before(FisModel.model_validate(data), np.random.default_rng(seed), 40)
+
+
+@pytest.mark.parametrize("name", ["friction_default", "current_default", "friction_faithful",
+                                  "current_faithful"])
+def test_every_shipped_model_evaluates_as_before_its_fast_path(name: str) -> None:
+    from importlib import resources
+
+    from guidelube.fis import load_fis
+
+    model = load_fis(str(resources.files("guidelube") / "models" / f"{name}.json"))
+    _assert_evaluates_as_before(model, np.random.default_rng(5), 500)

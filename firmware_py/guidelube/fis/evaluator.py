@@ -162,6 +162,7 @@ class Evaluator:
         self._scalar_weights = tuple(float(w) for w in weights)
         self._unit_weights = all(w == 1.0 for w in weights)
         self._scalar_or = tuple(is_or)
+        self._fast = self._fast_path()
 
     # --- inputs ----------------------------------------------------------------------
 
@@ -210,6 +211,70 @@ class Evaluator:
 
     def evaluate(self, values: Mapping[str, float] | Sequence[float]) -> FisResult:
         """Evaluate one sample, given by input name or in the model's input order."""
+        return self._fast(values)
+
+    def _fast_path(self) -> Callable[[Mapping[str, float] | Sequence[float]], FisResult]:
+        """What `evaluate` runs: the controller's common case, a list or tuple of numbers
+        inside the ranges, in one loop over the inputs (issue 29: the per-step checks cost
+        up to 1.4x a plain loop); anything else (a mapping, a value out of range, not a
+        number or not finite, an overflow, no rule firing) goes to `_evaluate_general`,
+        which decides, clamps and words the errors as before. Same numbers either way: the
+        same operations in the same order."""
+        general, coords, n = self._evaluate_general, self._evaluate_model_coordinates, self.n_inputs
+        log_inputs = set(self._log_inputs)
+        rows = tuple((lo, hi, i in log_inputs) for i, (lo, hi) in enumerate(self._ranges))
+        log, mul, make = math.log, operator.mul, tuple.__new__
+        if self._single_rule is not None and all(t == "gbellmf" for (t, _), in self._mfs):
+            # one rule of bells (a linear regression as a FIS, what the default set-up
+            # ships): its firing strength is the product of one bell per input, in the loop
+            bells = tuple((lo, hi, lg, p[0], 2 * p[1], p[2])
+                          for (lo, hi, lg), ((_, p),) in zip(rows, self._mfs, strict=True))
+            coef = self._single_rule
+            const, linear = coef[-1], coef[:-1]
+            first_order = self._order == 1
+
+            def one_rule(values: Mapping[str, float] | Sequence[float]) -> FisResult:
+                if (type(values) is list or type(values) is tuple) and len(values) == n:
+                    u: list[float] = []
+                    total = 1.0
+                    try:
+                        for v, (lo, hi, lg, a, b2, c) in zip(values, bells):  # noqa: B905
+                            x = float(v)
+                            if not lo <= x <= hi:  # also NaN: the general path decides
+                                break
+                            if lg:
+                                x = log(x)
+                            u.append(x)
+                            total *= 1.0 / (1.0 + abs((x - c) / a) ** b2)
+                        else:
+                            if total > 0.0:
+                                value = const + sum(map(mul, u, linear)) if first_order else const
+                                return make(FisResult, (value, False, {}, total))
+                    except (TypeError, ValueError, OverflowError, ZeroDivisionError):
+                        pass
+                return general(values)
+
+            return one_rule
+
+        def inside(values: Mapping[str, float] | Sequence[float]) -> FisResult:
+            if (type(values) is list or type(values) is tuple) and len(values) == n:
+                u: list[float] = []
+                try:
+                    for v, (lo, hi, lg) in zip(values, rows):  # noqa: B905 (length checked)
+                        x = float(v)
+                        if not lo <= x <= hi:  # also NaN: the general path decides
+                            break
+                        u.append(log(x) if lg else x)
+                    else:
+                        return coords(u, {}, u)
+                except (TypeError, ValueError, FisEvaluationError):
+                    pass  # no rule fires: the general path words it in the inputs' units
+            return general(values)
+
+        return inside
+
+    def _evaluate_general(self, values: Mapping[str, float] | Sequence[float]) -> FisResult:
+        """Any sample: checked (the message names the culprit), clamped, transformed."""
         xs = self._as_vector(values)
         clamped: dict[str, float] = {}
         for i, (lo, hi) in enumerate(self._ranges):
