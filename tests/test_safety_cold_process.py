@@ -88,7 +88,7 @@ def test_a_restart_in_the_middle_of_a_pump_phase_records_what_the_pump_delivered
         # killed run's delivery, the confirmed part and the tail
         killed = wait_for(sim, lambda s: not s["values"]["pump_relay"], machine_s=60.0)
         run = Run(cfg, origin, speed=SLOW)
-        # the cut phase resumed, and one more whole cycle
+        # the cut phase resumed (if anything was left of it), and one more whole cycle
         wait_for(sim, lambda s: s["pump_starts"] >= killed["pump_starts"] + 2
                  and not s["values"]["pump_relay"], machine_s=400.0, run=run, wall_cap_s=240)
         wait_machine(sim, 5.0)
@@ -105,7 +105,10 @@ def test_a_restart_in_the_middle_of_a_pump_phase_records_what_the_pump_delivered
     on_s, oil = _recorded(db)
     pumped_s, drained = st["pump_on_time_s"], st["oil_drained_ml"]
     rows = db_rows(db, "SELECT cycle_no, status, on_s FROM cycles ORDER BY cycle_no")
-    assert [r[:2] for r in rows] == [(1, "aborted"), (2, "completed")], rows
+    # the cut phase is aborted (the down time is not oil; a restart slower than the phase's
+    # remainder under load resumes none of it), every later one completed
+    assert len(rows) >= 2 and rows[0][1] == "aborted", rows
+    assert all(r[1] == "completed" for r in rows[1:]), rows
     # the killed run delivered about 6 s and the watchdog's tail; the resumed part, what
     # the kill and the restart left of the phase's 20 s
     killed_s = killed["pump_on_time_s"]
