@@ -27,6 +27,7 @@ from controller_support import sim_controller_data, toml_dumps
 from guidelube.cli import main
 from guidelube.clock import ScaledClock
 from guidelube.config import parse_config
+from guidelube.core.resolution import LUBE_DECIMALS
 from guidelube.signing import generate_keypair
 from mqtt_helpers import Broker, Subscriber
 from test_controller_kill import _db_facts, _drain, _ready
@@ -274,4 +275,9 @@ def test_run_process_killed_and_restarted_loses_no_event_and_takes_a_pushed_mode
         assert len({json.dumps(c, sort_keys=True) for c in copies}) == 1  # duplicates identical
     print(f"events {len(got)}, delivered more than once {sum(len(c) > 1 for c in got.values())}")
     by_cycle = {c[0]["cycle_no"]: c[0]["oil_ml"] for s, c in got.items() if kinds[s] == "lube"}
-    assert by_cycle == dict(cycles)  # every recorded cycle on the broker, nothing else
+    # every recorded cycle on the broker, nothing else; its oil as the event carries it
+    # (the relay's confirmed ON time, at the payload's 0.01 ml: core/resolution.py)
+    recorded = dict(cycles)
+    assert sorted(by_cycle) == sorted(recorded)
+    for no, oil in recorded.items():
+        assert by_cycle[no] == pytest.approx(oil, abs=0.5 * 10 ** -LUBE_DECIMALS["oil_ml"] + 1e-9)
