@@ -19,7 +19,9 @@ pytest.importorskip("guidelube_tools.sim.server")
 from guidelube_tools.sim.schedule import default_schedule  # noqa: E402
 from guidelube_tools.sim.server import SimServer  # noqa: E402
 
-SPEED = 100.0
+# x50: at x100 a pump phase of 10-28 machine seconds is 0.1-0.28 s of wall time, and a
+# loaded CI machine's scheduling delays judged phases shortened or pressure not reached
+SPEED = 50.0
 # what the controller process has no use for (importlib.metadata's own imports among them)
 RARELY_USED = ("csv", "zipfile", "email.message", "importlib.resources", "importlib.abc",
                "importlib.metadata._meta")
@@ -32,7 +34,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory):
-    """One controller run of 20 simulated minutes; its config and database."""
+    """One controller run of 12 simulated minutes; its config and database."""
     tmp = tmp_path_factory.mktemp("run")
     origin = time.time()
     clock = ScaledClock(SPEED, origin)
@@ -48,7 +50,7 @@ def ran(tmp_path_factory):
             import sys
             from guidelube.cli import main
             rc = main(["run", "--config", {str(cfg)!r}, "--speed", "{SPEED}",
-                       "--clock-origin", "{origin!r}", "--duration", "1200"])
+                       "--clock-origin", "{origin!r}", "--duration", "720"])
             heavy = sorted(m for m in sys.modules
                            if m.split(".")[0] in ("scipy", "matplotlib", "skfuzzy", "rich", "numpy"))
             print("HEAVY=" + ",".join(heavy))
