@@ -12,9 +12,11 @@ windows; a day: ~270 cycles). Both end now, so "today" and the last 7 days hold 
   stored state restored, the open cycles repaired, the last lubrication found, the
   retention prune, the models recorded, the first state document (the shadow summary
   included); on a fresh copy of the file each round, median.
-- start-up without the quick_check: the same with StateStore's start-up integrity check
-  (PRAGMA quick_check, which reads every page of the file: issue 21's damaged-file
-  detection) left out, to show what the rest of the start costs.
+- start-up with the quick_check deferred: the same as `guidelube run` opens the store
+  (`open_for_controller(defer_check=True)`): the integrity check (PRAGMA quick_check,
+  which reads every page of the file: issue 21's damaged-file detection) runs after the
+  first poll, beside the loop, so this is what READY and the first poll wait for; "start-up"
+  is the check inside the open, as before.
 - status: `guidelube status --json --db FILE` as a process, wall time, median.
 Each ratio is year / day, measured in the same run; the target is <= 1.2.
 """
@@ -71,18 +73,15 @@ def start_up_s(db: Path, tmp: Path, integrity: bool = True) -> float:
     cfg = base_config(tmp, state={"db_path": str(copy)})
     clock = SimulatedClock(time.time())
     models = ModelSet.load(cfg.models)
-    check = StateStore._check_integrity
-    if not integrity:  # the start's PRAGMA quick_check (issue 21), which reads every page
-        StateStore._check_integrity = lambda self: None  # type: ignore[method-assign]
     t = time.perf_counter()
-    try:
-        store = StateStore(copy, machine="m1")
-    finally:
-        StateStore._check_integrity = check  # type: ignore[method-assign]
+    # integrity False: the quick check deferred to after the first poll, as run does
+    store = StateStore(copy, machine="m1", check_integrity=integrity)
     ctl = Controller(cfg, ScriptedMachine(clock), clock, store, models, mode="shadow")
     ctl.start()
     ctl.state_doc()
     dt = time.perf_counter() - t
+    store.check_integrity_later()  # what the first poll starts: done before the next round
+    store.wait_integrity(120.0)
     ctl.close()
     for p in tmp.glob(copy.name + "*"):
         p.unlink()
@@ -119,7 +118,7 @@ def main() -> int:
     bases = {k: "http://{}:{}".format(*s.address) for k, s in servers.items()}
     results: dict[str, dict[str, list[float]]] = {
         m: {"day": [], "year": []} for m in ("GET /history", "start-up",
-                                            "start-up without the quick_check",
+                                            "start-up, quick_check deferred",
                                             "status --json")}
     try:
         for k in dbs:  # warm: the page's first read opens its connection
@@ -129,7 +128,7 @@ def main() -> int:
                 for _ in range(5):
                     results["GET /history"][k].append(get_history_s(bases[k]))
                 results["start-up"][k].append(start_up_s(db, tmp))
-                results["start-up without the quick_check"][k].append(
+                results["start-up, quick_check deferred"][k].append(
                     start_up_s(db, tmp, integrity=False))
                 results["status --json"][k].append(status_s(db))
     finally:

@@ -172,3 +172,35 @@ def test_a_controller_stopped_mid_pump_records_only_the_oil_until_the_watchdog_d
     assert status == [("aborted",)], status
     codes = {r[0] for r in db_rows(db, "SELECT code FROM alarms")}
     assert "pump_shortened" in codes, codes
+
+
+def test_a_state_file_damaged_where_the_start_does_not_read_is_alarmed_after_the_first_poll(
+        tmp_path, origin):
+    """Damage only a check of every page finds (a bad block under old cutting windows):
+    `run` no longer waits for that check before READY and the first poll; it runs after
+    them and the damage is `storage_error` with the alarm output ON, the pump on the
+    maker's timer, and the marker that makes the next start move the file aside."""
+    from test_safety_rules import _damaged_deep
+
+    db = tmp_path / "state.db"
+    _damaged_deep(db)
+    sim = Sim(origin)
+    run = None
+    try:
+        cfg = write_config(tmp_path, sim.port, control={"ordinary_on_s": 10.0,
+                                                        "ordinary_off_s": 60.0})
+        run = Run(cfg, origin)
+        st = wait_for(sim, lambda s: s["values"]["alarm_output"], machine_s=600.0, run=run)
+        st = wait_for(sim, lambda s: s["pump_starts"] >= 1, machine_s=200.0, run=run)
+        assert st["values"]["alarm_output"] is True
+        rc, err = run.stop()
+        run = None
+    finally:
+        if run is not None:
+            run.stop()
+        sim.stop()
+    assert rc == 0, err[-2000:]
+    assert "Traceback" not in err
+    assert "quick_check found the state database damaged" in err, err[-2000:]
+    assert (tmp_path / "state.db.check-failed").exists()
+    assert db.exists()  # moved aside by the next start, not under a running store

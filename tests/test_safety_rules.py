@@ -380,3 +380,95 @@ def test_a_full_disk_at_start_gives_an_in_memory_store(tmp_path):
         assert db.exists() and not list(d.glob("state.db.damaged-*"))
     finally:
         subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+# -- the start's integrity check comes after the first poll -----------------------------------
+def _damaged_deep(path: Path) -> None:
+    """A state file damaged in pages only the cutting windows use (a bad SD card block):
+    every query of the start works, only a check of every page finds it."""
+    from guidelube.state import StateStore
+
+    s = StateStore(path)
+    s.conn.execute("PRAGMA synchronous=OFF")  # a test's set-up: 2000 commits, no fsync
+    for k in range(2000):
+        t = 1_799_999_000.0 + k / 10  # recent: the start's pruning keeps them
+        s.record_cut({"started_at": t, "ended_at": t + 0.05, "speed_rpm": 500.0, "doc_mm": 1.0,
+                      "feed_mm_rev": 0.25, "im_a": 2.5, "x_current_a": None,
+                      "spindle_current_a": None, "temperatures": {}, "mode": "smart",
+                      "since_lube_s": 1.0})
+    s.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    s.close()
+    size = path.stat().st_size
+    with path.open("r+b") as f:
+        f.seek(size - 3 * 4096)
+        f.write(random.Random(3).randbytes(2 * 4096))
+
+
+def _controller_on(store, tmp_path):
+    from controller_support import ScriptedMachine, base_config
+    from guidelube.clock import SimulatedClock
+    from guidelube.controller.loop import Controller
+    from guidelube.controller.models import ModelSet
+
+    cfg = base_config(tmp_path, controller={"mode": "ordinary", "poll_period_s": 1.0})
+    clock = SimulatedClock(1_800_000_000.0)
+    io = ScriptedMachine(clock)
+    ctl = Controller(cfg, io, clock, store, ModelSet.load(cfg.models))
+    return ctl, io, clock
+
+
+def test_the_start_integrity_check_runs_after_the_first_poll_and_alarms_a_damaged_file(
+        tmp_path):
+    # PRAGMA quick_check reads every page: ~1.4 s on a year's database, and it ran inside
+    # the store's open, before READY and the first poll. Deferred, a file damaged where no
+    # start query reaches opens, is polled at once, and is storage_error (alarm output ON,
+    # the timer) when the check that follows the first poll finds it; the next start moves
+    # it aside
+    from guidelube.state import open_for_controller
+
+    db = tmp_path / "state.db"
+    _damaged_deep(db)
+    store = open_for_controller(db, machine="lathe-1", defer_check=True)
+    assert store.start_problem is None and store.integrity == "deferred"
+    ctl, io, clock = _controller_on(store, tmp_path)
+    seen: list[str] = []
+    read_all = io.read_all
+    io.read_all = lambda: (seen.append(store.integrity), read_all())[1]
+    try:
+        ctl.start()
+        ctl.step()  # the first poll: before the check
+        assert seen == ["deferred"]
+        assert store.wait_integrity(30.0) == "damaged"
+        clock.advance(1.0)
+        ctl.step()
+        assert "storage_error" in store.active_codes()
+        assert "quick_check" in (store.write_error or "")
+        assert io.coils["alarm_output"] is True
+    finally:
+        ctl.close()
+    assert (tmp_path / "state.db.check-failed").exists()
+    again = open_for_controller(db, machine="lathe-1", defer_check=True)
+    try:  # checked at once at the next start: moved aside, a new file begins
+        assert again.start_problem is not None and "moved aside" in again.start_problem
+        assert not (tmp_path / "state.db.check-failed").exists()
+    finally:
+        again.close()
+
+
+def test_a_sound_state_file_passes_the_deferred_check_and_raises_nothing(tmp_path):
+    from guidelube.state import open_for_controller
+
+    db = tmp_path / "state.db"
+    _real_db(db)
+    store = open_for_controller(db, machine="lathe-1", defer_check=True)
+    ctl, io, clock = _controller_on(store, tmp_path)
+    try:
+        ctl.start()
+        ctl.step()
+        assert store.wait_integrity(30.0) == "ok"
+        clock.advance(1.0)
+        ctl.step()
+        assert store.write_error is None and "storage_error" not in store.active_codes()
+    finally:
+        ctl.close()
+    assert not (tmp_path / "state.db.check-failed").exists()

@@ -147,8 +147,11 @@ def run_handler(args: argparse.Namespace) -> int:
     try:
         # never fatal: a state file that cannot be used gives an in-memory store, the
         # maker's timer and storage_error (a damaged file is moved aside, kept)
+        # its quick check of every page comes after the first poll (seconds on a year's
+        # file: READY and the first poll do not wait for it)
         store = open_for_controller(db, reservoir_ml=cfg.pump.reservoir_ml,
-                                    machine=cfg.machine.machine_id, at=clock.time())
+                                    machine=cfg.machine.machine_id, at=clock.time(),
+                                    defer_check=True)
         if store.start_problem is not None:
             store.raise_alarm(STORAGE_ALARM, printable_line(
                 f"{store.start_problem}; lubricating on the maker's timer"), clock.time())

@@ -189,8 +189,13 @@ class CyclePersistence:
         store keeps the changes in memory and writes them when it works again (the oil of a
         cycle that pumped is recorded then); meanwhile `storage_error` is raised (it drives
         the alarm output) and the cycles run on the maker's timer. So is a state file deleted
-        or replaced while running (what the run records reaches no file a restart reads)."""
+        or replaced while running (what the run records reaches no file a restart reads),
+        and a file the start's deferred quick check finds damaged: the check starts at the
+        end of the first poll (it reads every page: seconds on a year's file, which held up
+        READY and the first poll) and runs beside the loop."""
         store = self.store
+        store.check_integrity_later()
+        store.integrity_problem()  # damaged: the write error for the rest of the run
         store.check_file()  # a file deleted or replaced under the store is storage failing
         if store.write_error is None and not store.pending_writes:
             return

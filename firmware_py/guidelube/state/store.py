@@ -34,6 +34,7 @@ from typing import Any
 
 from guidelube.errors import DataFileError
 from guidelube.state import outbox
+from guidelube.state.integrity import DeferredCheck, check_failed_marker, check_pages
 from guidelube.state.kept import KeptWrites
 
 SCHEMA_VERSION = 1
@@ -182,13 +183,6 @@ def _stored_version(conn: sqlite3.Connection, path: Path) -> int | None:
     return int(row[0]) if row is not None else None
 
 
-def _check_integrity(conn: sqlite3.Connection) -> None:
-    """A file SQLite opens may still be damaged where no query of the start reaches (a
-    file truncated to half): a quick check reads every page once, at start only."""
-    row = conn.execute("PRAGMA quick_check(1)").fetchone()
-    if row is None or str(row[0]).lower() != "ok":
-        raise sqlite3.DatabaseError(
-            f"database disk image is malformed ({row[0] if row else 'no answer'})")
 
 
 def _connect(path: Path, *, readonly: bool, memory: str | None) -> sqlite3.Connection:
@@ -231,16 +225,22 @@ class StateStore(StateReads):
     def __init__(
         self, path: str | Path, *, reservoir_ml: float = 4000.0, machine: str = "machine",
         readonly: bool = False, start_problem: str | None = None,
+        check_integrity: bool = True,
     ) -> None:
         """The controller's store (creates and migrates the file), or with `readonly` a
         reader's (status, export): opened `mode=ro`, never migrated, never locked for writing,
         so it can neither change the file nor make a running controller wait. With
         `start_problem` (see `open_for_controller`): an in-memory store for a controller
-        whose file could not be used; `write_error` then says so for as long as it runs."""
+        whose file could not be used; `write_error` then says so for as long as it runs.
+        `check_integrity` False defers the file's quick check (every page read: seconds on
+        a year's file) to `check_integrity_later`, which the controller calls after its
+        first poll (`integrity` says where it stands)."""
         self.path = Path(path)
         self.machine = machine
         self.readonly = readonly
         self._kept = KeptWrites(self.path, start_problem)
+        self._integrity = DeferredCheck(
+            self.path, self._kept, lambda: _connect(self.path, readonly=True, memory=None))
         # every code this process raised (newly or again while active): an alarm restored
         # from before a restart that no rule of this process raised is a memory, not a
         # judgement (the controller clears it after its first polls)
@@ -264,7 +264,9 @@ class StateStore(StateReads):
             else:
                 self._migrate(reservoir_ml)
                 if start_problem is None:
-                    _check_integrity(self.conn)
+                    if check_integrity:
+                        check_pages(self.conn)
+                    self._integrity.state = "checked" if check_integrity else "deferred"
                     self._kept.opened()
             # active alarm codes, so that the loop's per-tick "clear if raised" costs no I/O
             self._active = {
@@ -339,6 +341,20 @@ class StateStore(StateReads):
     def flush(self) -> bool:
         """Write what was kept while storage failed, in order (KeptWrites.flush)."""
         return self._kept.flush()
+
+    # -- the deferred integrity check (state/integrity.py) --------------------------------
+    @property
+    def integrity(self) -> str:
+        return self._integrity.state
+
+    def check_integrity_later(self) -> None:
+        self._integrity.start()
+
+    def wait_integrity(self, timeout_s: float) -> str:
+        return self._integrity.wait(timeout_s)
+
+    def integrity_problem(self) -> str | None:
+        return self._integrity.problem()
 
     def _enqueue(self, kind: str, payload: dict[str, Any]) -> int | None:
         seq = outbox.enqueue(self.conn, kind, payload, machine=self.machine)
@@ -645,20 +661,38 @@ def reading(path: str | Path) -> Iterator[None]:
 _SIDECARS = ("-wal", "-shm")
 
 
+def _unlink_quietly(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass  # a read-only directory: the marker stays, the next start checks again
+
+
 def open_for_controller(
     path: str | Path, *, reservoir_ml: float = 4000.0, machine: str = "machine",
-    at: float | None = None,
+    at: float | None = None, defer_check: bool = False,
 ) -> StateStore:
     """The controller's store. Nothing about storage is fatal at start: a file that cannot
     be opened, read or written (garbage, a file truncated to half, a read-only remount, a
     full disk) gives an in-memory store whose `start_problem` says why; the controller then
     runs on the maker's timer with `storage_error` raised (the store's `write_error` says
     so for the whole run). A damaged file is moved aside first (kept for analysis, as
-    `NAME.damaged-YYYYmmdd-HHMMSS`), so the next start begins a new one."""
+    `NAME.damaged-YYYYmmdd-HHMMSS`), so the next start begins a new one.
+
+    `defer_check`: the quick check of every page is left to the controller, after its first
+    poll (`StateStore.check_integrity_later`), unless the last deferred check found the file
+    damaged (its marker is there): then it is checked now."""
     p = Path(path)
+    marker = check_failed_marker(p)
+    check_now = not defer_check or marker.exists()
     try:
-        return StateStore(p, reservoir_ml=reservoir_ml, machine=machine)
+        store = StateStore(p, reservoir_ml=reservoir_ml, machine=machine,
+                           check_integrity=check_now)
+        if check_now:
+            _unlink_quietly(marker)  # checked now: sound
+        return store
     except DamagedStateFile as exc:
+        _unlink_quietly(marker)
         problem = str(exc)
         stamp = _time.strftime("%Y%m%d-%H%M%S",
                                _time.localtime(at if at is not None else _time.time()))
