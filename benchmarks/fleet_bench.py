@@ -377,6 +377,17 @@ def bench_reports(url: str, days: int) -> dict[str, float]:
                        capture_output=True, check=True)
         walls.append(time.perf_counter() - t)
     out["oil_command_s"] = statistics.median(walls)
+    # the floors of the same minutes: the interpreter, the command's imports, its --help
+    for name, cmd in (("python_s", [sys.executable, "-c", "pass"]),
+                      ("imports_s", [sys.executable, "-c",
+                                     "import psycopg, guidelube_tools.fleet.oil"]),
+                      ("oil_help_s", [*CLI, "fleet", "oil", "--help"])):
+        walls = []
+        for _ in range(5):
+            t = time.perf_counter()
+            subprocess.run(cmd, capture_output=True, check=True)
+            walls.append(time.perf_counter() - t)
+        out[name] = statistics.median(walls)
     return out
 
 
