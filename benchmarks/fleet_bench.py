@@ -1,7 +1,7 @@
 """The fleet store, measured: ingest, recorders through a real Mosquitto, and the reports.
 
     .venv/bin/python benchmarks/fleet_bench.py [--machines 500] [--days 30] [--backlog-days 3]
-        [--live-rate 3000] [--only-load | --no-load]
+        [--live-rate 3000] [--only-load | --no-load | --only-year]
 
 1. Ingest without the broker, on a private PostgreSQL cluster (durable: fsync on), against
    the recorder's previous store in the same run (one INSERT and commit per event into an
@@ -436,7 +436,10 @@ def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, float]:
             " cycles_ordinary, cycles_shadow, cycles_other, oil_ul, baseline_ul, run_ms,"
             " cycles_no_baseline) SELECT 'm' || lpad(m::text, 3, '0'), %s::date + d,"
             " 'site' || (m %% 4), 288, 230, 58, 0, 0, 288 * 30100, 288 * 30000, 288 * 300000, 0"
-            " FROM generate_series(0, 499) m, generate_series(0, 364) d", (start.date(),))
+            " FROM generate_series(0, 499) m, generate_series(0, 364) d"
+            # in the order the recorders leave the rows: by day (each upsert writes a new row
+            # version), the machines in no order within it
+            " ORDER BY d, md5(m::text || '-' || d::text)", (start.date(),))
         for month in range(1, 13):
             c.execute(f"CREATE TABLE guidelube_events_p2026_{month:02d} PARTITION OF"
                       f" guidelube_events FOR VALUES FROM ('2026-{month:02d}-01+00') TO"
@@ -453,7 +456,22 @@ def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, float]:
         c.execute("ANALYZE")
         store = PostgresStore(url)
         since = start.timestamp()
-        out = {"year_all_rollup_ms": median_ms(lambda: store.oil_days(since), 9),
+        # the peer: the same rows sorted whole (the store's way before it grouped them by
+        # machine), interleaved with the store's query so that both see the same load
+        from guidelube_tools.fleet.store import PG_OIL_ROLLUP
+
+        whole = PG_OIL_ROLLUP.format(machine="")
+
+        def sorted_whole() -> None:
+            sorted(store.conn.execute(whole, {"first_full_day": start.date()},
+                                      binary=True).fetchall())
+
+        grouped, peer = [], []
+        for _ in range(11):
+            grouped.append(median_ms(lambda: store.oil_days(since), 1))
+            peer.append(median_ms(sorted_whole, 1))
+        out = {"year_all_rollup_ms": statistics.median(grouped),
+               "year_all_rollup_sorted_whole_ms": statistics.median(peer),
                "year_one_rollup_ms": median_ms(lambda: store.oil_days(since, "m007"), 21)}
         raw_one = ("SELECT (time AT TIME ZONE 'UTC')::date, count(*), sum(oil_ml),"
                    " sum(baseline_ml) FROM guidelube_events WHERE machine = 'm007'"
@@ -479,9 +497,15 @@ def main() -> int:
     p.add_argument("--year-raw-machines", type=int, default=20)
     p.add_argument("--only-load", action="store_true", help="the broker load and its check only")
     p.add_argument("--no-load", action="store_true", help="ingest, month and year only")
+    p.add_argument("--only-year", action="store_true", help="the year's queries only")
     a = p.parse_args()
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, PgCluster(durable=True) as pg:
+        if a.only_year:
+            before = load_now()
+            res["year"] = {**bench_year(pg, a.year_raw_machines), "load": [before, load_now()]}
+            print(json.dumps(res, indent=1))
+            return 0
         if not a.only_load:
             before = load_now()
             res["ingest"] = {**bench_ingest(pg, a.ingest_events), "load": [before, load_now()]}

@@ -304,6 +304,28 @@ def _pg_error_text(exc: Exception) -> str:
     return text[0] if text else type(exc).__name__
 
 
+def _by_machine_and_day(rows: list[Any]) -> list[Any]:
+    """The rows in (machine, day) order, sorted here and not in SQL (the server's sort of a
+    year of a fleet took longer than the rest of the query). The rollup's rows lie in no
+    useful order (each upsert writes a new row version where there is room: roughly by day,
+    the machines shuffled within it), which a sort of the whole list pays n log n for;
+    grouped by machine first, each machine's days come nearly in order and its sort is
+    about a pass (benchmarks/RESULTS-fleet.md, section 3)."""
+    groups: dict[str, list[Any]] = {}
+    for row in rows:
+        group = groups.get(row[0])
+        if group is None:
+            groups[row[0]] = [row]
+        else:
+            group.append(row)
+    out: list[Any] = []
+    for machine in sorted(groups):
+        group = groups[machine]
+        group.sort()
+        out += group
+    return out
+
+
 class PostgresStore(Store):
     placeholder = "%s"
 
@@ -592,9 +614,7 @@ class PostgresStore(Store):
         sql = PG_OIL_ROLLUP.format(machine=only)
         if first_full > since:
             sql += " UNION ALL " + PG_OIL_PARTIAL.format(machine=only)
-        rows = self.conn.execute(sql, params, binary=True).fetchall()
-        rows.sort()  # here, not in SQL: a third of the time for a year of a fleet
-        return rows
+        return _by_machine_and_day(self.conn.execute(sql, params, binary=True).fetchall())
 
     def last_states(self, site: str | None = None) -> list[dict[str, Any]]:
         rows = self.conn.execute(
