@@ -160,6 +160,9 @@ def wheelhouse(built, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return wh
 
 
+# an offline pip install into a new venv: 5 s on a quiet machine, past the suite's 120 s
+# default on a loaded one (its own commands have their time-outs)
+@pytest.mark.timeout(600)
 def test_install_sh_wheelhouse_installs_the_box_offline_and_it_runs_without_the_tools(
         wheelhouse, tmp_path):
     root = tmp_path / "root"
