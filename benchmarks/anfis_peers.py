@@ -211,20 +211,28 @@ def run_scale(job: dict[str, Any], out: dict[str, Any]) -> None:
     out["train_rmse"], _ = errors(y[sample], pred)
 
 
-# --- learning curves (anfis_speed.py): training RMSE against CPU seconds, per epoch -----
+# --- learning curves (anfis_speed.py): training RMSE against CPU seconds ----------------
+#
+# A curve job may carry "target" (stop once the training RMSE on all rows is at or below
+# it), "budget_s" (stop after this much training CPU) and "epochs" (at most this many).
+# Evaluation on all rows is never counted in a peer's time; ours has none to exclude (its
+# error on all rows is a by-product of the least squares it solves on all rows).
 
 def curve_ours_lm(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str, Any]:
     from guidelube_tools.anfis import lm
     from guidelube_tools.anfis.init import genfis_grid
 
+    warm = job.get("warm_start", True)
     c0 = cpu_s()
     history: list[list[float]] = []
     model = genfis_grid(x, job["mfs"], "gbellmf", 1)
-    res = lm.train_batch([model], x, y, None, job["epochs"], ridge=1e-9,
+    res = lm.train_batch([model], x, y, None, job["epochs"], ridge=1e-9, warm_start=warm,
                          on_iteration=lambda it, r, c: history.append([it, r, cpu_s() - c0]))
     assert res is not None
+    start = ("premise first fitted on seeded nested subsamples (lm.WARM_START_ROWS)" if warm
+             else "from the grid's initial premise (the trainer before the warm start)")
     return {"setup": f"{job['mfs']} gbellmf order 1, Levenberg-Marquardt + LSE (variable "
-                     "projection), our default optimiser", "history": history}
+                     f"projection), {job['epochs']} iterations, {start}", "history": history}
 
 
 def curve_ours_matlab(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str, Any]:
@@ -232,9 +240,58 @@ def curve_ours_matlab(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict
     return info
 
 
-def _rmse(y: np.ndarray, pred: np.ndarray) -> float:
+def _rmse(y: np.ndarray, pred: Any) -> float:
     e = np.asarray(pred, dtype=np.float64).ravel() - y
     return float(np.sqrt(np.mean(e * e)))
+
+
+class _Stop(Exception):
+    """Raised out of a peer's own training loop: target reached, budget spent, diverged."""
+
+
+class Checkpoints:
+    """A peer's training CPU (evaluation excluded) and its RMSE on all rows every `every`
+    optimiser steps and at every epoch's end; stops its loop at the job's limits."""
+
+    def __init__(self, job: dict[str, Any], evaluate: Any, steps_per_epoch: int,
+                 checks_per_epoch: int = 1) -> None:
+        self.evaluate, self.per_epoch = evaluate, max(1, steps_per_epoch)
+        self.every = max(1, -(-self.per_epoch // max(1, checks_per_epoch)))
+        self.target = job.get("target", -1.0)
+        self.budget = job.get("budget_s", 1e9)
+        self.max_epochs = job["epochs"]
+        self.history: list[list[float]] = []
+        self.steps, self.spent, self.t0 = 0, 0.0, cpu_s()
+        self.stopped = ""
+
+    def wrap(self, optimiser: Any) -> Any:
+        step = optimiser.step
+
+        def counted(*args: Any, **kwargs: Any) -> Any:
+            out = step(*args, **kwargs)
+            self.steps += 1
+            if self.steps % self.every == 0 or self.steps % self.per_epoch == 0:
+                self.check(self.steps / self.per_epoch)
+            return out
+
+        optimiser.step = counted
+        return optimiser
+
+    def check(self, epoch: float) -> None:
+        self.spent += cpu_s() - self.t0
+        rmse = self.evaluate()
+        self.history.append([round(epoch, 4), rmse, self.spent])
+        if rmse != rmse or rmse == float("inf"):
+            self.stopped = "diverged (NaN)"
+        elif rmse <= self.target:
+            self.stopped = "target reached"
+        elif self.spent > self.budget:
+            self.stopped = f"budget {self.budget:g} CPU s spent"
+        elif epoch >= self.max_epochs:
+            self.stopped = f"{self.max_epochs} epochs done"
+        if self.stopped:
+            raise _Stop(self.stopped)
+        self.t0 = cpu_s()
 
 
 def curve_sanfis(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str, Any]:
@@ -242,7 +299,7 @@ def curve_sanfis(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str,
     from sanfis import SANFIS
 
     torch.manual_seed(0)
-    mfs, batch = job["mfs"], job["batch"]
+    mfs, batch, lr = job["mfs"], job["batch"], job.get("lr", 0.005)
     mean, std = x.mean(axis=0), x.std(axis=0)
     xs = (x - mean) / std
     membfuncs = []
@@ -253,20 +310,30 @@ def curve_sanfis(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str,
             "c": {"value": np.linspace(lo, hi, m).tolist(), "trainable": True},
             "a": {"value": [half * half] * m, "trainable": True},
             "b": {"value": [2.0] * m, "trainable": True}}})
-    # scale="Std": sanfis standardises its inputs itself (what it expects)
+    # scale="Std": sanfis standardises its inputs (and target) itself, what it expects
     model = SANFIS(membfuncs=membfuncs, n_input=x.shape[1], scale="Std")
     xt = torch.tensor(x, dtype=torch.float32)
     yt = torch.tensor(y, dtype=torch.float32).reshape(-1, 1)
-    opt = torch.optim.Adam(model.parameters(), lr=job.get("lr", 0.005))
-    c0 = cpu_s()
-    # one fit call for all epochs (called epoch by epoch it fails on its own run state)
-    model.fit([xt, yt], [xt, yt], optimizer=opt, loss_function=torch.nn.MSELoss(),
-              batch_size=batch, epochs=job["epochs"], patience=10**9, disable_output=True)
-    spent = cpu_s() - c0
-    pred = model.predict(xt).numpy().ravel()
-    return {"setup": f"grid {mfs} bell, Adam lr {job.get('lr', 0.005)}, batch {batch}, "
-                     "inputs standardised (scale='Std')",
-            "history": [[job["epochs"], _rmse(y, pred), spent]]}
+    steps = -(-len(y) // batch)
+    def evaluate() -> float:
+        # its predict in one forward pass (predict itself concatenates 1,000-row batches
+        # one by one, quadratic in the rows), through its own scaler
+        with torch.no_grad():
+            sc = model.scaler
+            out = model(sc.transform_S(xt), sc.transform_X(xt))
+            return _rmse(y, sc.transform_y(out, inverse=True).numpy())
+
+    ck = Checkpoints(job, evaluate, steps, job.get("checks_per_epoch", 4))
+    opt = ck.wrap(torch.optim.Adam(model.parameters(), lr=lr))
+    # its own fit loop, stopped from the optimiser's step; its per-epoch validation on 2
+    # rows only (the RMSE on all rows is the checkpoints', outside the time)
+    try:
+        model.fit([xt, yt], [xt[:2], yt[:2]], optimizer=opt, loss_function=torch.nn.MSELoss(),
+                  batch_size=batch, epochs=10**6, patience=10**9, disable_output=True)
+    except _Stop:
+        pass
+    return {"setup": f"grid {mfs} bell, Adam lr {lr}, batch {batch}, inputs standardised "
+                     "(its scale='Std')", "history": ck.history, "stopped": ck.stopped}
 
 
 def curve_jfpower(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str, Any]:
@@ -306,47 +373,66 @@ def curve_jfpower(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str
     else:  # its train_anfis default
         opt = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.99)
     crit = torch.nn.MSELoss(reduction="sum")
-    c0 = cpu_s()
-    history = []
-    for epoch in range(1, job["epochs"] + 1):
-        # train_anfis_with's epoch, without its prints: mini-batch steps, then LSE on all
-        for xb, yb in data:
-            loss = crit(model(xb), yb)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+
+    def evaluate() -> float:
         with torch.no_grad():
-            model.fit_coeff(xt, yt)
-            spent = cpu_s() - c0
-            pred = model(xt).numpy().ravel()
-        history.append([epoch, _rmse(y, pred), spent])
-        c0 += cpu_s() - c0 - spent
-        if spent > job.get("budget_s", 1e9):
-            break
+            return _rmse(y, model(xt).numpy())
+
+    # its consequents are refitted once an epoch (below), so an epoch's end is the only
+    # point where its model is what its method makes
+    ck = Checkpoints(job, evaluate, 1)
+    try:
+        for epoch in range(1, 10**6):
+            # train_anfis_with's epoch, without its prints: mini-batch steps, then LSE on all
+            for xb, yb in data:
+                loss = crit(model(xb), yb)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            with torch.no_grad():
+                model.fit_coeff(xt, yt)
+            ck.check(epoch)
+    except _Stop:
+        pass
     how = (f"Adam lr {job.get('lr', 0.01)}" if job.get("optimiser") == "adam"
-           else "its default SGD lr 1e-4 momentum 0.99, sum loss")
-    return {"setup": f"grid {mfs} bell, hybrid (LSE on all rows per epoch) + {how}, batch "
-                     f"{batch}, inputs z-scored", "history": history}
+           else "its default SGD lr 1e-4 momentum 0.99")
+    return {"setup": f"grid {mfs} bell, hybrid (LSE on all rows per epoch) + {how}, sum loss, "
+                     f"batch {batch}, inputs z-scored", "history": ck.history,
+            "stopped": ck.stopped}
 
 
 def curve_xanfis(x: np.ndarray, y: np.ndarray, job: dict[str, Any]) -> dict[str, Any]:
     from xanfis import AnfisRegressor
 
-    mean, std = x.mean(axis=0), x.std(axis=0)
-    xs = (x - mean) / std  # it does not scale its inputs: standardised here
+    if job.get("scale") == "minmax":  # [0, 1], which its initialisation expects
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        xs = (x - lo) / (hi - lo)
+    else:  # z-scored (it does not scale its inputs itself)
+        xs = (x - x.mean(axis=0)) / x.std(axis=0)
     rules = int(math.prod(job["mfs"]))
-    kw: dict[str, Any] = {}
-    if job.get("batch"):
-        kw["batch_size"] = job["batch"]
-    model = AnfisRegressor(num_rules=rules, mf_class="GBell", epochs=job["epochs"],
-                           early_stopping=False, valid_rate=None, verbose=False, seed=0, **kw)
-    c0 = cpu_s()
-    model.fit(xs, y)
-    spent = cpu_s() - c0
-    pred = np.asarray(model.predict(xs)).ravel()
-    return {"setup": f"{rules} rules (its rule-per-MF structure), GBell, its hybrid, batch "
-                     f"{job.get('batch') or 'default'}, inputs standardised",
-            "history": [[job["epochs"], _rmse(y, pred), spent]]}
+    batch, lr = job["batch"], job.get("lr", 0.001)
+    steps = -(-len(y) // batch)
+    holder: dict[str, Any] = {}
+    ck = Checkpoints(job, lambda: _rmse(y, holder["m"].predict(xs)), steps,
+                     job.get("checks_per_epoch", 4))
+
+    class Timed(AnfisRegressor):  # type: ignore[misc, valid-type]
+        def build_model(self) -> None:
+            super().build_model()
+            ck.wrap(self.optimizer)
+
+    model = Timed(num_rules=rules, mf_class="GBell", epochs=10**6, batch_size=batch,
+                  optim="Adam", optim_params={"lr": lr}, early_stopping=False,
+                  valid_rate=None, verbose=False, seed=0)
+    holder["m"] = model
+    try:
+        model.fit(xs, y)
+    except _Stop:
+        pass
+    return {"setup": f"{rules} rules (its rule-per-MF structure), GBell, its hybrid (LSE on "
+                     f"each mini-batch + Adam lr {lr}), batch {batch}, inputs "
+                     f"{'in [0, 1]' if job.get('scale') == 'minmax' else 'z-scored'}",
+            "history": ck.history, "stopped": ck.stopped}
 
 
 CURVES = {"ours-lm": curve_ours_lm, "ours-matlab": curve_ours_matlab, "sanfis": curve_sanfis,
