@@ -46,3 +46,12 @@ def test_a_window_without_conditions_still_closes_as_before():
     out = [t.update(float(i), 2.0) for i in range(5)] + [t.update(5.0, 0.1)]
     got = [w for w in out if w is not None]
     assert len(got) == 1 and got[0].conditions is None and got[0].im_a == pytest.approx(2.0)
+
+
+def test_a_measured_speed_that_wanders_a_few_rpm_does_not_split_the_window():
+    t = _tracker()
+    out = [t.update(float(i), 2.0, conditions=dict(LIGHT, speed_rpm=750.0 + (i % 3) * 2.5))
+           for i in range(10)]
+    out.append(t.update(10.0, 0.0, conditions=LIGHT))
+    got = [w for w in out if w is not None]
+    assert len(got) == 1 and got[0].ended_at - got[0].started_at == pytest.approx(9.0)

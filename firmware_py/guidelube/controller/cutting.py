@@ -9,7 +9,10 @@ which is where the reversal spikes fall. A change of the (complete) cutting cond
 the middle of a cut ends the window there and starts the next: an IM is measured under one
 set of conditions, never across a job change (a late poll that misses the pause between
 two jobs' passes would otherwise give the next, heavier job's current to the last one's
-conditions). Pure: values and times in, windows out.
+conditions). A change is a job change when a condition moves by more than
+`CHANGE_REL` of the window's value: a PLC serving a measured speed that wanders by a few
+rpm does not cut its windows into pieces too short to count. Pure: values and times in,
+windows out.
 
 Why not IM as the level sustained for a spike-rejection time (a rule that needs samples
 denser than that, a waveform block): the controller sees one polled value every 0.5-3 s,
@@ -19,6 +22,21 @@ where that rule finds no IM at all.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+CHANGE_REL = 0.05  # a job change: some condition moved by more than this share
+
+
+def changed(a: dict[str, float | None], b: dict[str, float | None]) -> bool:
+    """Whether complete conditions `b` are another job than `a` (CHANGE_REL)."""
+    if a.keys() != b.keys():
+        return True
+    for k, va in a.items():
+        vb = b[k]
+        if va is None or vb is None:
+            return True
+        if abs(vb - va) > CHANGE_REL * max(abs(va), abs(vb)):
+            return True
+    return False
 
 
 @dataclass(frozen=True)
@@ -64,7 +82,7 @@ class CuttingTracker:
             self.cutting = True
             closed = None
             if (complete is not None and self._conditions is not None
-                    and complete != self._conditions and self._samples):
+                    and changed(self._conditions, complete) and self._samples):
                 closed = self._close(now)  # the job changed in the middle of the cut
             if complete is not None and self._conditions is None:
                 self._conditions = complete

@@ -322,7 +322,10 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
     def _observe(self, now: float) -> None:
         sig = self.sig
         mono = self.clock.monotonic()
-        seen = self.observer.observe(self.signals, mono, self.conditions(now))
+        # the CNC's speed and feed are measured values that move within a cut (constant
+        # surface speed): its windows do not end at a change of them
+        seen = self.observer.observe(self.signals, mono, None if self.cfg.cutting.source
+                                     == "cnc" else self.conditions(now))
         self.idle.on_poll(mono, seen.moving)
         if seen.window is not None:
             # the conditions the window was cut under (a job change ends a window)
