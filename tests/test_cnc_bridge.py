@@ -63,6 +63,21 @@ def test_the_controller_judges_the_link_file_never_keeping_old_values(tmp_path: 
     assert link.read(p, 100.0, 5.0).spindle_stopped
 
 
+def test_a_link_file_stamped_in_the_future_is_not_trusted_for_ever(tmp_path: Path) -> None:
+    """A sample stamped ahead of the box's clock (the clock stepped back after the bridge
+    wrote it, or a file the bridge did not write) had a negative age: fresh for ever, its
+    speed and feed kept in force after the bridge died."""
+    p = tmp_path / "cnc.json"
+    link.write(p, {"time": 100.0 + 1e6, "ok": True, "speed_rpm": 625.0, "feed_mm_rev": 0.2,
+                   "program": "O1", "doc_mm": 1.5, "cutting": True})
+    for now in (100.0, 500.0, 100_000.0):
+        view = link.read(p, now, 5.0)
+        assert view.speed_rpm is None and "future" in (view.problem or ""), view
+    # a clock a little behind the bridge's (within the staleness) is still read
+    link.write(p, {"time": 103.0, "ok": True, "speed_rpm": 625.0, "feed_mm_rev": 0.2})
+    assert link.read(p, 100.0, 5.0).speed_rpm == pytest.approx(625.0)
+
+
 @pytest.mark.parametrize("kind", ["entity", "deep", "huge", "garbage"])
 def test_hostile_mtconnect_documents_are_refused_in_one_line(kind: str) -> None:
     from cnc_servers import hostile_doc

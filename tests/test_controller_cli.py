@@ -217,6 +217,47 @@ def test_signal_while_pumping_switches_the_relay_off_and_exits_0(tmp_path, sig):
         sim.stop()
 
 
+def test_sigusr1_and_sigusr2_mid_pump_are_ignored_and_sigterm_still_stops_with_the_relay_off(
+        tmp_path):
+    """Their default action killed the box mid-pump without its shutdown path: the relay
+    stayed ON until the module's watchdog dropped it, the cycle left `pumping`."""
+    import signal as signals
+
+    origin = time.time()
+    sim = SimServer(parse_config(sim_controller_data(tmp_path, 1)).io,
+                    clock=ScaledClock(20.0, origin), schedule=default_schedule(job_s=600.0),
+                    initial_film=0.7)
+    sim.start()
+    proc = None
+    try:
+        cfg = tmp_path / "lathe.toml"
+        cfg.write_text(toml_dumps(sim_controller_data(tmp_path, sim.port, pump={
+            "min_off_s": 0.0})))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "guidelube.cli", "run", "--config", str(cfg), "--speed",
+             "20", "--clock-origin", repr(origin)], stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while not sim.served()["pump_relay"] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert sim.served()["pump_relay"], "the pump never started"
+        for sig in (signals.SIGUSR1, signals.SIGUSR2, signals.SIGUSR1):
+            proc.send_signal(sig)
+            time.sleep(0.1)
+        assert proc.poll() is None, "a SIGUSR killed the box"
+        proc.send_signal(signals.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert sim.served()["pump_relay"] is False
+        assert err.count("SIGUSR1 ignored") == 1 and err.count("SIGUSR2 ignored") == 1, err
+        proc = None
+    finally:
+        if proc is not None:
+            proc.kill()
+            proc.communicate()
+        sim.stop()
+
+
 def test_a_damaged_state_file_is_moved_aside_the_relay_switched_off_first_and_run_goes_on(
         tmp_path):
     # issue 21: nothing at start is fatal but a config the box cannot run; a damaged state

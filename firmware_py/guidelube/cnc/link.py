@@ -83,6 +83,12 @@ def read(path: Path, now: float, stale_after_s: float) -> CncView:
     if not math.isfinite(age) or age > stale_after_s:
         return CncView(None, None, None, None, None,
                        f"CNC bridge stale ({age:.0f} s since its last sample)")
+    if age < -stale_after_s:
+        # a sample from the future (the wall clock stepped back after it was written, or
+        # a file not written by the bridge) would never grow old: unknown, not fresh
+        return CncView(None, None, None, None, None,
+                       f"CNC link file stamped {-age:.0f} s in the future (the clock "
+                       "stepped back?): not trusted")
     program = doc.get("program") if isinstance(doc.get("program"), str) else None
     cutting = doc.get("cutting") if isinstance(doc.get("cutting"), bool) else None
     if doc.get("ok") is not True:

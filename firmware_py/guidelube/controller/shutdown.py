@@ -42,6 +42,12 @@ class Shutdown:
 
         for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
             signal.signal(sig, handler)
+        # the other signals whose default action ends a process skip the shutdown path
+        # (relay OFF first) and leave the pump to the module's watchdog: SIGUSR1 is what
+        # log-rotation scripts send to "reopen logs". The box has no log file to reopen:
+        # they are said once each and ignored; SIGTERM stops it
+        for sig in IGNORED_SIGNALS:
+            signal.signal(sig, _ignored)
 
     def run(self, reason: str = "exit") -> list[str]:
         """Run every handler once: outputs first, then the rest in reverse order of
@@ -74,3 +80,18 @@ class Shutdown:
     @property
     def done(self) -> bool:
         return self._done
+
+
+# signals whose default action terminates the process, other than the three that stop the
+# box through its shutdown path (SIGKILL and SIGSTOP cannot be caught)
+IGNORED_SIGNALS = tuple(getattr(signal, n) for n in (
+    "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGVTALRM", "SIGPROF", "SIGIO", "SIGPWR", "SIGSTKFLT")
+    if hasattr(signal, n))
+_said: set[int] = set()
+
+
+def _ignored(signum: int, _frame: FrameType | None) -> None:
+    if signum not in _said:
+        _said.add(signum)
+        log.warning("%s ignored (the box stops on SIGTERM, SIGINT or SIGHUP; it has no log "
+                    "file to reopen)", signal.Signals(signum).name)
