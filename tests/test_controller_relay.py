@@ -7,6 +7,7 @@ import os
 import socket
 import threading
 import time
+from typing import Any
 
 import pytest
 from guidelube.clock import SimulatedClock
@@ -215,3 +216,79 @@ def test_off_not_read_back_is_retried_reported_and_logged_once(caplog):
         assert any("read back after" in r.getMessage() for r in caplog.records)
     finally:
         guard.close()
+
+
+class _WeldableIO:
+    """A pump module whose OFF writes are acknowledged and not applied while `welded`
+    (the read-back says ON), and which records what the box says of its watchdog."""
+
+    def __init__(self, clock: Any) -> None:
+        from guidelube.io.quality import Quality, Reading
+
+        self._Reading, self._Quality, self.clock = Reading, Quality, clock
+        self.coil = False
+        self.welded = False
+        self.held: list[bool] = []
+
+    def write_coil(self, name: str, on: bool) -> Any:
+        if on or not self.welded:
+            self.coil = on
+        return self._Reading(name, self.coil, "", self._Quality.good, self.clock.time())
+
+    def read_all(self) -> dict[str, Any]:
+        return {}
+
+    def close(self) -> None:
+        pass
+
+    def hold_watchdog_feed(self, signal: str, held: bool) -> None:
+        if not self.held or self.held[-1] != held:
+            self.held.append(held)
+
+
+class _NoReadings:
+    def reading(self, name: str) -> None:
+        return None
+
+
+class _Alarms:
+    def __init__(self) -> None:
+        self.active: set[str] = set()
+
+    def raise_alarm(self, code: str, message: str, at: float, details: Any = None) -> bool:
+        self.active.add(code)
+        return True
+
+    def clear_alarm(self, code: str, at: float) -> bool:
+        self.active.discard(code)
+        return True
+
+
+def test_a_relay_whose_off_does_not_read_back_stops_the_feed_of_its_modules_watchdog():
+    """The last line holds: a relay the box cannot switch OFF (welded, or a module that
+    acknowledges OFF and does not apply it) is left to the module's watchdog, which runs
+    out only when the box stops feeding it; fed again once the OFF reads back."""
+    from guidelube.clock import SimulatedClock
+    from guidelube.controller.outputs import PumpDriver
+
+    clock = SimulatedClock(1_800_000_000.0)
+    io = _WeldableIO(clock)
+    alarms = _Alarms()
+    pump = PumpDriver(io, "pump_relay", clock, max_on_s=60.0, min_off_s=0.0)
+    pump.relay.force_off("start")
+    on, _ = pump.request(True)
+    pump.supervise(True, on, _NoReadings(), alarms, clock.time())  # type: ignore[arg-type]
+    assert on and io.coil and io.held == [False]
+    clock.sleep(10.0)
+    io.welded = True
+    on, _ = pump.request(False)
+    pump.supervise(False, on, None, alarms, clock.time())  # type: ignore[arg-type]
+    assert on and io.coil and io.held == [False, True]
+    assert "relay_unconfirmed" in alarms.active
+    clock.sleep(5.0)
+    io.welded = False  # the module's watchdog ran out and dropped it, or the weld let go
+    pump.relay.force_off("retry")
+    on, _ = pump.request(False)
+    pump.supervise(False, on, None, alarms, clock.time())  # type: ignore[arg-type]
+    assert not on and not io.coil and io.held == [False, True, False]
+    assert "relay_unconfirmed" not in alarms.active

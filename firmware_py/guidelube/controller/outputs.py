@@ -114,6 +114,12 @@ class PumpDriver:
         an OFF not confirmed may leave the pump running, an ON not confirmed may leave the
         guideway dry."""
         st = self.relay.status
+        # the last line holds: while an OFF does not read back the box is not in control
+        # of the relay, and it stops feeding that module's watchdog so that the module
+        # drops it (an adapter without module watchdogs has nothing to stop)
+        hold = getattr(self.io, "hold_watchdog_feed", None)
+        if hold is not None:
+            hold(self.signal, st.off_unconfirmed_s is not None)
         if st.confirmed:
             alarms.clear_alarm("relay_unconfirmed", now)
             return

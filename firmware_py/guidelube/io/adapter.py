@@ -97,6 +97,9 @@ class ModbusIO:
         self._buses: dict[str, ModbusBus] = {}
         self._devices: dict[str, _Device] = {}
         self._watchdogs: dict[str, ModuleWatchdog] = {}
+        # devices whose watchdog the box stops feeding (hold_watchdog_feed): it runs out
+        # and the module drops the outputs the box cannot switch OFF itself
+        self._unfed: set[str] = set()
         self._signals: dict[str, SignalSpec] = resolve_signals(io_config)
         self._last: dict[str, Reading] = {}
         # what the status probes of the last poll read, by signal: the raw code or a failure
@@ -170,6 +173,22 @@ class ModbusIO:
             raise InputError(f"no signal {name!r} in the config (have: {', '.join(self._signals)})")
         return sig
 
+    def hold_watchdog_feed(self, signal: str, held: bool) -> None:
+        """Stop (held) or resume feeding the watchdog of the module that carries `signal`:
+        while an OFF the box wrote does not read back, the box is not in control of that
+        output, and the last line is the module's own watchdog, which runs out only when
+        nobody feeds it (docs/io.md, "The last line")."""
+        spec = self._signals.get(signal)
+        if spec is None or spec.device not in self._watchdogs:
+            return
+        if held and spec.device not in self._unfed:
+            self._unfed.add(spec.device)
+            log.error("I/O watchdog %s: no longer fed (an OFF of %s does not read back): the "
+                      "module drops its outputs when it runs out", spec.device, signal)
+        elif not held and spec.device in self._unfed:
+            self._unfed.discard(spec.device)
+            log.warning("I/O watchdog %s: fed again", spec.device)
+
     # ---------------------------------------------------------------- reading
     def read_all(self, *, force: bool = False) -> dict[str, Reading]:
         return self.read(self._signals, force=force)
@@ -201,7 +220,7 @@ class ModbusIO:
         for dev_name, sigs in by_device.items():
             self._poll_device(self._devices[dev_name], sigs)
             wd = self._watchdogs.get(dev_name)
-            if wd is not None and wd.was_armed:
+            if wd is not None and wd.was_armed and dev_name not in self._unfed:
                 # checked first: a run-out one is restarted with a warning, not silently by
                 # the feed's new trigger value (which also resets the fault)
                 wd.check(now_mono)
