@@ -174,20 +174,14 @@ class ModbusIO:
         return sig
 
     def hold_watchdog_feed(self, signal: str, held: bool) -> None:
-        """Stop (held) or resume feeding the watchdog of the module that carries `signal`:
-        while an OFF the box wrote does not read back, the box is not in control of that
-        output, and the last line is the module's own watchdog, which runs out only when
-        nobody feeds it (docs/io.md, "The last line")."""
-        spec = self._signals.get(signal)
-        if spec is None or spec.device not in self._watchdogs:
-            return
-        if held and spec.device not in self._unfed:
-            self._unfed.add(spec.device)
-            log.error("I/O watchdog %s: no longer fed (an OFF of %s does not read back): the "
-                      "module drops its outputs when it runs out", spec.device, signal)
-        elif not held and spec.device in self._unfed:
-            self._unfed.discard(spec.device)
-            log.warning("I/O watchdog %s: fed again", spec.device)
+        """Stop (held) or resume feeding the watchdog of `signal`'s module: an OFF that does
+        not read back is left to the module's watchdog, which runs out only unfed."""
+        dev = self._signals[signal].device if signal in self._signals else ""
+        if dev in self._watchdogs and held != (dev in self._unfed):
+            (self._unfed.add if held else self._unfed.discard)(dev)
+            log.log(logging.ERROR if held else logging.WARNING, "I/O watchdog %s: %s", dev,
+                    f"no longer fed (an OFF of {signal} does not read back)" if held
+                    else "fed again")
 
     # ---------------------------------------------------------------- reading
     def read_all(self, *, force: bool = False) -> dict[str, Reading]:
