@@ -578,3 +578,46 @@ def test_a_reading_taken_by_this_poll_is_not_stale_however_long_the_poll_took(ri
     assert not {"sensor_z_current", "untrusted_inputs"} & r.store.active_codes()
     done = [c for c in r.cycles() if c["status"] == "completed"]
     assert done and done[-1]["mode"] == "smart" and done[-1]["level"] == 3
+
+
+class _Welded(ScriptedMachine):
+    """The pump module acknowledges OFF writes and does not apply them while `welded`."""
+
+    welded = False
+
+    def write_coil(self, name, on):
+        if name == "pump_relay" and not on and self.welded:
+            self.writes.append((self.clock.time(), name, on))
+            return self._Reading(name, True, "", self._Quality.good, self.clock.time())
+        return super().write_coil(name, on)
+
+
+def test_a_phase_whose_off_does_not_read_back_is_recorded_with_the_on_time_until_it_does(
+        tmp_path):
+    """Oil is what the relay did after the phase too: a welded relay's phase was recorded
+    at its OFF request (30 s) while the relay ran on until the module dropped it."""
+    r = Rig(tmp_path, mode="ordinary")
+    try:
+        r.io = _Welded(r.clock)
+        r.ctl.close()
+        r.store = StateStore(r.cfg.state.db_path, machine="m1")
+        r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
+                           mode="ordinary")
+        r.ctl.start()
+        r.job(1)
+        while not r.io.coils["pump_relay"]:
+            r.run_for(1)
+        r.io.welded = True
+        r.run_for(45)  # the 30 s phase is over; its OFF does not read back
+        assert r.io.coils["pump_relay"]
+        assert [c["status"] for c in r.cycles()] == ["pumping"]  # not recorded yet
+        assert "relay_unconfirmed" in r.store.active_codes()
+        r.io.welded = False  # the module's watchdog dropped it (or the weld let go)
+        r.run_for(5)
+        c = r.cycles()[0]
+        assert c["status"] == "completed"
+        # ON from the phase's start until the OFF read back: 30 s and about 15 more
+        assert 44.0 <= c["on_s"] <= 52.0, c
+        assert c["oil_ml"] == pytest.approx(c["on_s"] * 1.8, rel=1e-6)
+    finally:
+        r.close()

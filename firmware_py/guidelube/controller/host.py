@@ -42,6 +42,9 @@ class SafetyChecks(Base):
 
     _restored_alarms: set[str]  # the controller's: alarms active before the restart
     _ledger_at: PhaseLedger | None  # the controller's: the pump phase's delivery ledger
+    # a phase over whose OFF has not read back: recorded when it does (its transition, the
+    # state between two cycles of one tick); None: none
+    _ending: tuple[Transition, CycleState | None] | None = None
 
     # -- oil is what the relay did -------------------------------------------------------
     def phase_delivered_s(self, cycle: CycleState) -> float | None:
@@ -64,6 +67,25 @@ class SafetyChecks(Base):
             return
         led.saved_s = led.delivered(self.relay.delivered_s())
         self.save_state()
+
+    def _end_or_wait(self, t: Transition, now: float, between: CycleState | None) -> None:
+        """Oil is what the relay did, also after the phase: a phase whose OFF does not read
+        back (a welded relay, a module that acknowledges OFF and does not apply it) is
+        recorded once it does, with its ON time until then, not at its OFF request."""
+        if self.relay.is_on and not self.cycle.pump_on:
+            self._flush_ending(now, force=True)  # one at a time
+            self._ending = (t, between)
+            return
+        self._end_cycle(self._delivered(t, now), now, between)
+
+    def _flush_ending(self, now: float, *, force: bool = False) -> None:
+        """Record the phase that waited for its OFF: once the OFF reads back, or `force`
+        (the next phase starts, the box stops) with what the relay did so far."""
+        if self._ending is None or (self.relay.is_on and not force):
+            return
+        (t, between), self._ending = self._ending, None
+        t = replace(t, at=max(t.at, self.clock.monotonic()))
+        self._end_cycle(self._delivered(t, now), now, between)
 
     def _delivered(self, t: Transition, now: float) -> Transition:
         """Oil is what the relay did (controller/safety.py): the phase's ON time and oil

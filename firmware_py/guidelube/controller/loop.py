@@ -161,6 +161,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             self.shutdown.add("mqtt", self.link.close)
         self.shutdown.add("state", self.save_state)
         self.shutdown.add("notify", self.notifier.stopping)
+        self.shutdown.add("phase", lambda: self._flush_ending(self.clock.time(), force=True))
         if not self.relay.start():
             log.error("pump relay OFF not confirmed at start; the watchdog keeps trying")
         now = self.clock.time()
@@ -292,6 +293,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             run_command(self, cmd)  # never raises: a failing command is an error reply
         self._cycle_tick(now)
         self._drive_pump(now)
+        self._flush_ending(now)
         self._save_delivery()
         self.persistence.check_storage(now)
         self._judge_restored(now)
@@ -433,6 +435,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             else:
                 between = None
             if t.kind == "cycle_started" and t.decision is not None:
+                self._flush_ending(now, force=True)
                 self._ledger_at = PhaseLedger(t.cycle_no, self.relay.delivered_s(),
                                               self.clock.monotonic())
                 self.recorder.begin(t, record or DecisionRecord(t.decision),
@@ -443,7 +446,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             elif t.kind in ("cycle_completed", "cycle_aborted"):
                 if not self.cycle.pump_on:
                     self.relay.request(False)  # OFF first: the record is what it delivered
-                self._end_cycle(self._delivered(t, now), now, between)
+                self._end_or_wait(t, now, between)
             elif t.kind != "skipped":
                 self.save_state()
 
