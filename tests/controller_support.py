@@ -103,7 +103,7 @@ class ScriptedMachine:
         phase = t % (self.cut_s + self.gap_s)
         return self.im_a if phase < self.cut_s else self.idle_a
 
-    def read_all(self) -> dict[str, Any]:
+    def read_all(self, *, force: bool = False) -> dict[str, Any]:
         t = self.clock.time()
         vals = dict(self.values)
         vals["z_current"] = self.z_current(t)

@@ -80,7 +80,7 @@ class ModelIO:
         # the WAGO module's armed watchdog: outputs drop when the master falls silent
         self.sim.machine.relay_deadline = now + self.watchdog_s
 
-    def read_all(self) -> dict[str, Reading]:
+    def read_all(self, *, force: bool = False) -> dict[str, Reading]:
         now = self.clock.time()
         self.sim.advance()
         values = self.sim.machine.values()

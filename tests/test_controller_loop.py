@@ -621,3 +621,25 @@ def test_a_phase_whose_off_does_not_read_back_is_recorded_with_the_on_time_until
         assert c["oil_ml"] == pytest.approx(c["on_s"] * 1.8, rel=1e-6)
     finally:
         r.close()
+
+
+def test_a_pump_without_pressure_is_cut_at_pressure_alarm_s_even_with_a_slower_poll(tmp_path):
+    """The pressure deadline was judged at polls: with a 19 s poll and pressure_alarm_s 15
+    a dry pump ran 19 s. The loop now ticks at the deadline, reading every signal afresh."""
+    r = Rig(tmp_path, mode="ordinary", controller={"poll_period_s": 19.0},
+            pump={"pressure_alarm_s": 15.0})
+    try:
+        r.io.pressure_follows_pump = False
+        r.io.values["pressure"] = False
+        r.job(1)
+        r.ctl.run(for_s=120)
+        phases = pump_phases(r.io)
+        assert phases, r.io.writes
+        assert phases[0] == pytest.approx(15.0, abs=0.01), phases
+        store = StateStore(r.cfg.state.db_path, machine="m1")  # run() closed its own
+        try:
+            assert "pressure_not_reached" in {a["code"] for a in store.active_alarms()}
+        finally:
+            store.close()
+    finally:
+        r.close()

@@ -235,7 +235,7 @@ class _WeldableIO:
             self.coil = on
         return self._Reading(name, self.coil, "", self._Quality.good, self.clock.time())
 
-    def read_all(self) -> dict[str, Any]:
+    def read_all(self, *, force: bool = False) -> dict[str, Any]:
         return {}
 
     def close(self) -> None:

@@ -26,7 +26,7 @@ class PlcMachine(ScriptedMachine):
         super().__init__(clock)
         self.conditions = LEVELS[level - 1]
 
-    def read_all(self) -> dict[str, Any]:
+    def read_all(self, *, force: bool = False) -> dict[str, Any]:
         s, d, f = self.conditions if self.moving else (0.0, 0.0, 0.0)
         self.values.update(plc_speed=s, plc_doc=d, plc_feed=f)
         t = self.clock.time()

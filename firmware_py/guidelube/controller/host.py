@@ -68,6 +68,13 @@ class SafetyChecks(Base):
         led.saved_s = led.delivered(self.relay.delivered_s())
         self.save_state()
 
+    def phase_deadline(self) -> float | None:
+        """The soonest supervisor deadline in this pump phase (monotonic), or None."""
+        if not self.cycle.pump_on:
+            return None
+        due = [d for rule in self.supervisors.rules if (d := rule.deadline()) is not None]
+        return min(due) if due else None
+
     def _end_or_wait(self, t: Transition, now: float, between: CycleState | None) -> None:
         """Oil is what the relay did, also after the phase: a phase whose OFF does not read
         back (a welded relay, a module that acknowledges OFF and does not apply it) is

@@ -240,6 +240,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         until = self.cycle.state.until
         if self.cycle.pump_on and until is not None:
             wait = min(wait, until - mono)
+        if (due := self.phase_deadline()) is not None:  # a supervisor's (pressure_alarm_s)
+            wait = min(wait, due - mono)
         return max(0.0, wait)
 
     def _wait(self, seconds: float) -> None:
@@ -280,7 +282,10 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         tick_mono = self.clock.monotonic()
         self.recorder.check_wall_step(now, self.clock.monotonic())
         self.ticks += 1
-        self.readings = self.io.read_all()
+        # at a supervisor's deadline every signal is read afresh (a poll's may be older)
+        due = self.phase_deadline()
+        self.readings = (self.io.read_all(force=True) if due is not None and tick_mono >= due
+                         else self.io.read_all())
         self.signals = self._evidence_of_work(SignalView.judge(
             self.readings, now=now, mono=tick_mono,
             stale_after_s=self.cfg.supervision.stale_after_s), now)

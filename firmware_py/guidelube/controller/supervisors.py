@@ -123,6 +123,11 @@ class Supervisor:
         """The state kept across a restart (stored with the cycle state), or None."""
         return None
 
+    def deadline(self) -> float | None:
+        """During a pump phase: the monotonic time this rule must judge at, when a poll may
+        come later (the loop ticks then, with fresh readings); None: the next poll will do."""
+        return None
+
     def restore(self, saved: Mapping[str, Any] | None, fault_cause: str | None) -> None:
         """At start-up, from what `saved` returned before the restart."""
 
@@ -293,6 +298,13 @@ class PressureSupervisor(Supervisor):
         if not self._reached and now - self._started_at >= self.alarm_s:
             return self._failed(now)
         return Verdict.OK
+
+    def deadline(self) -> float | None:
+        """While the pump runs without pressure: when `alarm_s` runs out (a poll slower
+        than it would run a dry pump past it)."""
+        if not self.signal or self._started_at is None or self._reached:
+            return None
+        return self._started_at + self.alarm_s
 
     def on_pump_end(self, now: float, on_s: float) -> Verdict:
         """A pump phase ended by itself: shorter than the alarm time and still no pressure
