@@ -217,10 +217,11 @@ def test_signal_while_pumping_switches_the_relay_off_and_exits_0(tmp_path, sig):
         sim.stop()
 
 
-def test_sigusr1_and_sigusr2_mid_pump_are_ignored_and_sigterm_still_stops_with_the_relay_off(
+def test_signals_that_would_kill_the_box_mid_pump_are_ignored_and_sigquit_stops_it_cleanly(
         tmp_path):
-    """Their default action killed the box mid-pump without its shutdown path: the relay
-    stayed ON until the module's watchdog dropped it, the cycle left `pumping`."""
+    """SIGUSR1/2, SIGXCPU, real-time signals (ignored) and SIGQUIT (a stop) killed the box
+    mid-pump by their default action, without its shutdown path: the relay stayed ON until
+    the module's watchdog dropped it, the cycle left `pumping`."""
     import signal as signals
 
     origin = time.time()
@@ -241,15 +242,18 @@ def test_sigusr1_and_sigusr2_mid_pump_are_ignored_and_sigterm_still_stops_with_t
         while not sim.served()["pump_relay"] and time.monotonic() < deadline:
             time.sleep(0.02)
         assert sim.served()["pump_relay"], "the pump never started"
-        for sig in (signals.SIGUSR1, signals.SIGUSR2, signals.SIGUSR1):
+        for sig in (signals.SIGUSR1, signals.SIGUSR2, signals.SIGUSR1, signals.SIGXCPU,
+                    signals.SIGRTMIN + 2):
             proc.send_signal(sig)
             time.sleep(0.1)
-        assert proc.poll() is None, "a SIGUSR killed the box"
-        proc.send_signal(signals.SIGTERM)
+        assert proc.poll() is None, "an ignorable signal killed the box"
+        proc.send_signal(signals.SIGQUIT)
         _, err = proc.communicate(timeout=20)
         assert proc.returncode == 0, err
         assert sim.served()["pump_relay"] is False
         assert err.count("SIGUSR1 ignored") == 1 and err.count("SIGUSR2 ignored") == 1, err
+        assert "SIGXCPU ignored" in err and "SIGRTMIN+2 ignored" in err
+        assert "stopped (SIGQUIT)" in err
         proc = None
     finally:
         if proc is not None:

@@ -40,7 +40,7 @@ class Shutdown:
         def handler(signum: int, _frame: FrameType | None) -> None:
             self.request(signal.Signals(signum).name)
 
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        for sig in STOP_SIGNALS:
             signal.signal(sig, handler)
         # the other signals whose default action ends a process skip the shutdown path
         # (relay OFF first) and leave the pump to the module's watchdog: SIGUSR1 is what
@@ -82,16 +82,31 @@ class Shutdown:
         return self._done
 
 
-# signals whose default action terminates the process, other than the three that stop the
-# box through its shutdown path (SIGKILL and SIGSTOP cannot be caught)
-IGNORED_SIGNALS = tuple(getattr(signal, n) for n in (
-    "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGVTALRM", "SIGPROF", "SIGIO", "SIGPWR", "SIGSTKFLT")
-    if hasattr(signal, n))
+# the signals that stop the box through its shutdown path (SIGQUIT too: a stop asked for
+# at a terminal, whose default would dump core without switching the relay OFF)
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGINT", "SIGHUP", "SIGQUIT")
+                     if hasattr(signal, n))
+# every other signal whose default action ends the process, but those that report the
+# process's own fault (SEGV, BUS, FPE, ILL, ABRT, SYS: not safely ignorable) and the two
+# that cannot be caught (KILL, STOP): said once and ignored
+IGNORED_SIGNALS = tuple(
+    [getattr(signal, n) for n in ("SIGUSR1", "SIGUSR2", "SIGALRM", "SIGVTALRM", "SIGPROF",
+                                  "SIGIO", "SIGPWR", "SIGSTKFLT", "SIGXCPU", "SIGXFSZ",
+                                  "SIGTRAP") if hasattr(signal, n)]
+    + (list(range(signal.SIGRTMIN, signal.SIGRTMAX + 1)) if hasattr(signal, "SIGRTMIN")
+       else []))
 _said: set[int] = set()
 
 
 def _ignored(signum: int, _frame: FrameType | None) -> None:
     if signum not in _said:
         _said.add(signum)
-        log.warning("%s ignored (the box stops on SIGTERM, SIGINT or SIGHUP; it has no log "
-                    "file to reopen)", signal.Signals(signum).name)
+        log.warning("signal %s ignored (the box stops on SIGTERM, SIGINT, SIGHUP or SIGQUIT; "
+                    "it has no log file to reopen)", _name(signum))
+
+
+def _name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:  # a real-time signal without a name of its own
+        return f"SIGRTMIN+{signum - signal.SIGRTMIN}"
