@@ -197,6 +197,11 @@ def run_handler(args: argparse.Namespace) -> int:
             if store is not None:
                 store.close()
         lock.release()
+    if ctl is not None and ctl.relay.is_on:
+        # the stop could not confirm the relay OFF (welded, or the module gone): not a
+        # clean stop; under Restart= the next start tries the OFF again at once
+        log.error("stopped with the pump relay's OFF not read back: exit 1")
+        return 1
     return 0
 
 
