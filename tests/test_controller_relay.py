@@ -292,3 +292,33 @@ def test_a_relay_whose_off_does_not_read_back_stops_the_feed_of_its_modules_watc
     pump.supervise(False, on, None, alarms, clock.time())  # type: ignore[arg-type]
     assert not on and not io.coil and io.held == [False, True, False]
     assert "relay_unconfirmed" not in alarms.active
+
+
+def test_a_relay_read_on_again_while_its_off_does_not_read_back_counts_as_on():
+    """A welded relay: its OFF does not read back and a poll could not read it once; the
+    ledger closed the period at that poll and never opened it again (the confirmed-ON
+    condition), so a phase that ran 153 s was recorded as 67 s."""
+    clock = SimulatedClock(1_800_000_000.0)
+    off_applies = [True]
+
+    def write(on: bool) -> bool:
+        return on or off_applies[0]
+
+    g = RelayGuard(write, clock, max_on_s=600.0, min_off_s=0.0)
+    g.force_off("start")
+    t0 = clock.monotonic()
+    assert g.request(True)
+    clock.sleep(10.0)
+    off_applies[0] = False  # welded from here
+    assert g.request(False)  # possibly ON: the OFF did not read back
+    clock.sleep(5.0)
+    g.observed(True, clock.monotonic())  # t0 + 15: read ON
+    clock.sleep(5.0)
+    g.observed(None, clock.monotonic())  # t0 + 20: not readable: closed at t0 + 15
+    clock.sleep(5.0)
+    g.observed(True, clock.monotonic())  # t0 + 25: read ON again: counted from here
+    clock.sleep(15.0)
+    off_applies[0] = True
+    assert g.force_off("retry")  # t0 + 40: the OFF reads back
+    assert g.delivered_s() == pytest.approx((15.0 - 0.0) + (40.0 - 25.0))
+    assert clock.monotonic() - t0 == pytest.approx(40.0)

@@ -189,8 +189,10 @@ class RelayGuard:
         it the same way; a later read of ON opens it again from that read."""
         with self._lock:
             if (on and self._on_confirmed_at is None and self._unread_since is not None
-                    and at > self._unread_since and self._on and self._confirmed):
-                # read ON again after reads that failed: confirmed from this read on
+                    and at > self._unread_since and self._on
+                    and (self._confirmed or self._off_pending_since is not None)):
+                # read ON again after reads that failed (in an ON period, or while an OFF
+                # does not read back: a welded relay runs on): counted from this read on
                 self._on_confirmed_at = self._seen_on_at = at
                 self._unread_since = None
                 return
