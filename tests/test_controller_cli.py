@@ -3,6 +3,7 @@ process on a scaled clock against the simulator, then the commands on its databa
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import subprocess
@@ -183,47 +184,10 @@ def test_run_with_a_bad_config_is_one_line_and_touches_nothing(tmp_path):
     assert not (tmp_path / "s.db").exists()
 
 
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
-def test_signal_while_pumping_switches_the_relay_off_and_exits_0(tmp_path, sig):
-    import signal as signals
-
-    origin = time.time()
-    clock = ScaledClock(20.0, origin)
-    sim = SimServer(parse_config(sim_controller_data(tmp_path, 1)).io, clock=clock,
-                    schedule=default_schedule(job_s=600.0), initial_film=0.7)
-    sim.start()
-    proc = None
-    try:
-        cfg = tmp_path / "lathe.toml"
-        cfg.write_text(toml_dumps(sim_controller_data(tmp_path, sim.port, pump={
-            "min_off_s": 0.0})))
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "guidelube.cli", "run", "--config", str(cfg), "--speed",
-             "20", "--clock-origin", repr(origin)], stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 30
-        while not sim.served()["pump_relay"] and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert sim.served()["pump_relay"], "the pump never started"
-        proc.send_signal(getattr(signals, sig))
-        out, err = proc.communicate(timeout=20)
-        assert proc.returncode == 0, err
-        assert sim.served()["pump_relay"] is False
-        proc = None
-    finally:
-        if proc is not None:
-            proc.kill()
-            proc.communicate()
-        sim.stop()
-
-
-def test_signals_that_would_kill_the_box_mid_pump_are_ignored_and_sigquit_stops_it_cleanly(
-        tmp_path):
-    """SIGUSR1/2, SIGXCPU, real-time signals (ignored) and SIGQUIT (a stop) killed the box
-    mid-pump by their default action, without its shutdown path: the relay stayed ON until
-    the module's watchdog dropped it, the cycle left `pumping`."""
-    import signal as signals
-
+@contextlib.contextmanager
+def _pumping(tmp_path):
+    """A `guidelube run` process in the middle of a pump phase against the simulator at x20:
+    (the process, the simulator). Killed on the way out if a test left it running."""
     origin = time.time()
     sim = SimServer(parse_config(sim_controller_data(tmp_path, 1)).io,
                     clock=ScaledClock(20.0, origin), schedule=default_schedule(job_s=600.0),
@@ -242,6 +206,34 @@ def test_signals_that_would_kill_the_box_mid_pump_are_ignored_and_sigquit_stops_
         while not sim.served()["pump_relay"] and time.monotonic() < deadline:
             time.sleep(0.02)
         assert sim.served()["pump_relay"], "the pump never started"
+        yield proc, sim
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        if proc is not None:
+            proc.communicate()
+        sim.stop()
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_signal_while_pumping_switches_the_relay_off_and_exits_0(tmp_path, sig):
+    import signal as signals
+
+    with _pumping(tmp_path) as (proc, sim):
+        proc.send_signal(getattr(signals, sig))
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err
+        assert sim.served()["pump_relay"] is False
+
+
+def test_signals_that_would_kill_the_box_mid_pump_are_ignored_and_sigquit_stops_it_cleanly(
+        tmp_path):
+    """SIGUSR1/2, SIGXCPU, real-time signals (ignored) and SIGQUIT (a stop) killed the box
+    mid-pump by their default action, without its shutdown path: the relay stayed ON until
+    the module's watchdog dropped it, the cycle left `pumping`."""
+    import signal as signals
+
+    with _pumping(tmp_path) as (proc, sim):
         for sig in (signals.SIGUSR1, signals.SIGUSR2, signals.SIGUSR1, signals.SIGXCPU,
                     signals.SIGRTMIN + 2):
             proc.send_signal(sig)
@@ -254,12 +246,6 @@ def test_signals_that_would_kill_the_box_mid_pump_are_ignored_and_sigquit_stops_
         assert err.count("SIGUSR1 ignored") == 1 and err.count("SIGUSR2 ignored") == 1, err
         assert "SIGXCPU ignored" in err and "SIGRTMIN+2 ignored" in err
         assert "stopped (SIGQUIT)" in err
-        proc = None
-    finally:
-        if proc is not None:
-            proc.kill()
-            proc.communicate()
-        sim.stop()
 
 
 def test_a_damaged_state_file_is_moved_aside_the_relay_switched_off_first_and_run_goes_on(

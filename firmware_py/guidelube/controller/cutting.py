@@ -27,16 +27,10 @@ CHANGE_REL = 0.05  # a job change: some condition moved by more than this share
 
 
 def changed(a: dict[str, float | None], b: dict[str, float | None]) -> bool:
-    """Whether complete conditions `b` are another job than `a` (CHANGE_REL)."""
-    if a.keys() != b.keys():
-        return True
-    for k, va in a.items():
-        vb = b[k]
-        if va is None or vb is None:
-            return True
-        if abs(vb - va) > CHANGE_REL * max(abs(va), abs(vb)):
-            return True
-    return False
+    """Whether complete conditions `b` are another job than complete `a` (CHANGE_REL)."""
+    return a.keys() != b.keys() or any(
+        abs(vb - va) > CHANGE_REL * max(abs(va), abs(vb))
+        for k, va in a.items() if va is not None and (vb := b[k]) is not None)
 
 
 @dataclass(frozen=True)
