@@ -316,9 +316,12 @@ def test_a_relay_read_on_again_while_its_off_does_not_read_back_counts_as_on():
     clock.sleep(5.0)
     g.observed(None, clock.monotonic())  # t0 + 20: not readable: closed at t0 + 15
     clock.sleep(5.0)
-    g.observed(True, clock.monotonic())  # t0 + 25: read ON again: counted from here
+    # t0 + 25: read ON again, no ON written since the read of ON at t0 + 15 (nothing but
+    # the box switches the relay ON): ON throughout the poll that could not read it
+    g.observed(True, clock.monotonic())
     clock.sleep(15.0)
     off_applies[0] = True
     assert g.force_off("retry")  # t0 + 40: the OFF reads back
-    assert g.delivered_s() == pytest.approx((15.0 - 0.0) + (40.0 - 25.0))
     assert clock.monotonic() - t0 == pytest.approx(40.0)
+    assert g.delivered_s() == pytest.approx(40.0)
+

@@ -243,3 +243,43 @@ def test_eight_hour_shift_mixed_schedule_no_cycle_missed_no_gap_oil_adds_up(sim_
         c["total"]["all"]["oil_ml"])
     # idle blocks are skipped: far fewer cycles than the fixed timer's 8 h / 330 s
     assert len(cycles) < 8 * 3600 / 330
+
+
+def _first_recorded(r, limit_s: float):
+    """Run until the first cycle is recorded (no longer `pumping`); the simulator's real
+    pump ON time then (the relay OFF, the next phase not yet started)."""
+    end = r.clock.time() + limit_s
+    while r.clock.time() < end:
+        r.run_for(0.5)
+        cycles = r.cycles()
+        if cycles and cycles[0]["status"] != "pumping":
+            st = r.sim.state()
+            assert not st["served"]["pump_relay"] or len(cycles) > 1, st
+            return cycles[0], st["pump_on_time_s"]
+    raise AssertionError(f"no cycle recorded within {limit_s} s: {r.cycles()}")
+
+
+@pytest.mark.parametrize("reads", ["fine", "flapping"])
+def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time(sim_rig, reads):
+    """Oil is what the relay did: a relay welded 3 s into a 30 s phase (the module
+    acknowledges the OFF, the relay stays ON until the module's watchdog drops it) was
+    recorded near its OFF request (20-25 s for 29-30 s ON: a third cold attack). The record
+    is the simulator's real ON time within a poll, whether the relay reads back fine or its
+    module answers only now and then."""
+    r = sim_rig(default_schedule(job_s=3600.0), mode="ordinary", faults=["relay-welded:3"],
+                controller={"poll_period_s": 1.0},
+                control={"ordinary_on_s": 30.0, "ordinary_off_s": 600.0},
+                io={"devices": {"pump": {"timeout_s": 0.1, "retries": 0}}})
+    if reads == "flapping":
+        end = r.clock.time() + 30.0
+        while r.clock.time() < end:  # the phase runs, then the module answers 2 s in 3
+            r.run_for(1.0)
+        for _ in range(4):
+            r.sim.inject("device-offline:pump")
+            r.run_for(1.0)
+            r.sim.clear("device-offline:pump")
+            r.run_for(2.0)
+    cycle, real_on_s = _first_recorded(r, 200.0)
+    assert real_on_s > 31.0, real_on_s  # the weld held it past its phase
+    assert abs(cycle["on_s"] - real_on_s) <= 1.0, (cycle, real_on_s)
+    assert cycle["oil_ml"] == pytest.approx(cycle["on_s"] * 1.8, rel=1e-6)

@@ -204,3 +204,38 @@ def test_a_state_file_damaged_where_the_start_does_not_read_is_alarmed_after_the
     assert "quick_check found the state database damaged" in err, err[-2000:]
     assert (tmp_path / "state.db.check-failed").exists()
     assert db.exists()  # moved aside by the next start, not under a running store
+
+
+def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time_by_run(
+        tmp_path, origin):
+    """A relay welded 3 s into a 30 s phase (the module acknowledges the OFF, the relay
+    reads back ON and stays ON until the module's watchdog drops it, 10 s unfed) was
+    recorded near its OFF request: 20-25 s for 29-30 s ON (a third cold attack). `run`
+    records the simulator's real ON time within a poll."""
+    from safety_process_support import db_rows
+
+    db = tmp_path / "state.db"
+    sim = Sim(origin, "--fault", "relay-welded:3")
+    run = None
+    try:
+        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
+                                                           "mode": "ordinary"},
+                           control={"ordinary_on_s": 30.0, "ordinary_off_s": 600.0})
+        run = Run(cfg, origin)
+        wait_for(sim, lambda s: s["pump_starts"] >= 1 and not s["values"]["pump_relay"],
+                 machine_s=300.0, run=run)
+        wait_machine(sim, 5.0)
+        rc, err = run.stop()
+        run = None
+        st = sim.state()
+    finally:
+        if run is not None:
+            run.stop()
+        sim.stop()
+    assert rc == 0, err[-2000:]
+    rows = db_rows(db, "SELECT status, on_s, oil_ml FROM cycles ORDER BY cycle_no")
+    assert st["pump_starts"] == 1 and len(rows) == 1, (st, rows)
+    assert st["pump_on_time_s"] > 35.0, st  # the weld held it past its phase
+    assert rows[0][0] != "pumping", rows
+    assert abs(rows[0][1] - st["pump_on_time_s"]) <= 1.0, (rows, st["pump_on_time_s"])
+

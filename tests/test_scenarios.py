@@ -40,7 +40,8 @@ def test_the_fault_kinds_cover_every_fault_the_simulator_has():
     from guidelube_tools.sim.faults import FAULT_NAMES
 
     assert {spec.split(":")[0] for spec, _, _ in FAULT_KINDS} >= set(FAULT_NAMES) - {
-        "loop-current"}  # a 4-20 mA loop: the sim wiring has none (issue 14's profiles)
+        "loop-current",  # a 4-20 mA loop: the sim wiring has none (issue 14's profiles)
+        "relay-welded"}  # a relay that cannot be switched OFF: test_controller_sim.py
 
 
 def test_a_fault_free_24_hour_mixed_shift_raises_no_alarm_and_never_runs_dry(tmp_path):

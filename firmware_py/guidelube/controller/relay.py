@@ -17,6 +17,8 @@ What the guard counts, whatever the bus does (docs/controller.md, "The pump rela
 - Oil is what the relay did: `delivered_s()` is the relay's confirmed ON time, from the
   ON's read-back to the OFF's read-back (or to the last poll that read it ON, when a poll
   reads it OFF while the guard has it ON: the module dropped it), summed over every period.
+  Polls that could not read it between two reads of ON count as ON when no ON was written
+  between them (nothing but the box switches the relay ON).
   A refused ON (min_off_s, an OFF not read back, a trip) adds nothing; a stall of the loop
   with the relay ON adds all of it. The loop records a phase's ON time and oil from the
   difference of two readings, never from the plan.
@@ -84,8 +86,11 @@ class RelayGuard:
         self._on_confirmed_at: float | None = None
         self._seen_on_at: float | None = None
         # a poll could not read the relay during an ON period (the period was closed at
-        # the last ON read): a later read of ON opens it again from that read
+        # the last ON read, `_unread_from`): a later read of ON, no ON written since, opens
+        # it again from that last ON read (nothing but the box switches the relay ON: it
+        # was ON throughout)
         self._unread_since: float | None = None
+        self._unread_from: float | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> bool:
@@ -161,7 +166,9 @@ class RelayGuard:
 
     # -- the delivery ledger --------------------------------------------------------------
     def _note_on_confirmed(self, now: float) -> None:
-        self._unread_since = None
+        """After every ON write (`now`: when it was written), read back or not: reads
+        that failed before it no longer count as ON once the relay reads ON again."""
+        self._unread_since = self._unread_from = None
         if self._confirmed and self._on_confirmed_at is None:
             self._on_confirmed_at = self._seen_on_at = now
 
@@ -186,15 +193,20 @@ class RelayGuard:
         means the module dropped it (its watchdog, a restart): the period ends at the last
         poll that read it ON (the oil after it is not counted: less oil recorded, the
         schedule lubricates sooner, never the other way). `on` None (the read failed) ends
-        it the same way; a later read of ON opens it again from that read."""
+        it the same way; a later read of ON with no ON written since opens it again from the
+        last read of ON: nothing but the box switches the relay ON, so it was ON throughout
+        (a welded relay whose module answers now and then). An ON written meanwhile ends
+        that wait (`_note_on_confirmed`): the relay may have been OFF between."""
         with self._lock:
             if (on and self._on_confirmed_at is None and self._unread_since is not None
                     and at > self._unread_since and self._on
                     and (self._confirmed or self._off_pending_since is not None)):
                 # read ON again after reads that failed (in an ON period, or while an OFF
-                # does not read back: a welded relay runs on): counted from this read on
-                self._on_confirmed_at = self._seen_on_at = at
-                self._unread_since = None
+                # does not read back: a welded relay runs on), no ON written since: ON
+                # throughout, from the last read of ON
+                start = self._unread_from if self._unread_from is not None else at
+                self._on_confirmed_at, self._seen_on_at = start, at
+                self._unread_since = self._unread_from = None
                 return
             if self._on_confirmed_at is None or at < self._on_confirmed_at:
                 return
@@ -205,7 +217,7 @@ class RelayGuard:
                 end = self._seen_on_at if self._seen_on_at is not None else at
                 self._close_period(end)
                 if on is None:
-                    self._unread_since = at
+                    self._unread_since, self._unread_from = at, end
 
     def reassert_on(self) -> bool:
         """Write ON again within the current ON period (its max_on_s count goes on): for a

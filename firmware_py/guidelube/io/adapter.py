@@ -415,14 +415,13 @@ class ModbusIO:
             return self.write_coil(name, on, _after_restart=True)
         if failure is not None:
             return self._fail_write(sig, failure.quality, failure.detail)
-        if state != on:
-            return self._fail_write(
-                sig, Quality.exception,
-                f"read-back shows {'ON' if state else 'OFF'} after writing {wanted}",
-            )
         reading = Reading(name, bool(state), sig.unit, Quality.good, self.clock.time())
-        self._keep(name, reading)
+        self._keep(name, reading)  # the coil as read, also when not as written (welded)
         self._last_attempt[name] = self.clock.monotonic()
+        if state != on:
+            detail = f"read-back shows {'ON' if state else 'OFF'} after writing {wanted}"
+            self._log.report(f"write {sig.name}", detail)
+            return Reading(name, None, sig.unit, Quality.exception, reading.timestamp, detail)
         return reading
 
     def _fail_write(self, sig: SignalSpec, quality: Quality, detail: str) -> Reading:

@@ -20,6 +20,10 @@
     module-restart:DEVICE          that Modbus module restarts (power dip, firmware reset):
                                    its outputs go to 0 and its watchdog comes back stopped
                                    and cleared, as after power-up; an event, not a state
+    relay-welded[:SECONDS]         the pump relay welds SECONDS (default 0) into each ON
+                                   period: the module acknowledges an OFF write and the relay
+                                   stays ON (its read-back shows ON); the module's watchdog
+                                   and a restart still drop it; cleared, the next OFF applies
 
 A spec is NAME or NAME:ARG[:ARG]. Unknown names or bad arguments are one-line errors.
 """
@@ -44,6 +48,7 @@ FAULT_NAMES = (
     "garbage-values",
     "signal-value",
     "module-restart",
+    "relay-welded",
 )
 _NEEDS_DEVICE = ("device-offline", "slow-replies", "garbage-values", "module-restart")
 # faults that happen once when injected and are not kept active
@@ -95,6 +100,18 @@ def parse_fault(spec: str) -> Fault:
             if not 0 <= ma <= 30:
                 raise InputError(f"fault {spec!r}: MA must be within 0..30")
         return Fault(name, args[0], ma)
+    if name == "relay-welded":
+        if len(args) > 1:
+            raise InputError(f"fault {spec!r}: give relay-welded[:SECONDS]")
+        after = 0.0
+        if args and args[0]:
+            try:
+                after = float(args[0])
+            except ValueError:
+                raise InputError(f"fault {spec!r}: SECONDS must be a number") from None
+            if not 0 <= after <= 86_400:
+                raise InputError(f"fault {spec!r}: SECONDS must be within 0..86400")
+        return Fault(name, None, after)
     if name == "signal-value":
         if len(args) != 2 or not args[0] or not args[1]:
             raise InputError(f"fault {spec!r}: give signal-value:SIGNAL:VALUE")

@@ -554,10 +554,18 @@ class SimServer:
                 on = bool(int(v) & (1 << p.bit)) if p.bit is not None else bool(v)
                 on = on != p.invert
                 if p.signal == "pump_relay":
-                    self.machine.pump.set_relay(on)
+                    if on or not self._welded():  # a welded relay stays ON
+                        self.machine.pump.set_relay(on)
                 else:
                     self.machine.set_alarm_output(on)
         return True
+
+    def _welded(self) -> bool:
+        """The relay-welded fault holds the pump relay ON now (an OFF is acknowledged and
+        not applied): SECONDS into its ON period or later."""
+        f = self.faults.get("relay-welded")
+        pump = self.machine.pump
+        return f is not None and pump.relay_on and pump.run_s >= (f.seconds or 0.0) - 1e-9
 
     def _refresh(self, dm: DeviceMap, table: str, start: int, registers: list[int]) -> None:
         extra: dict[int, int] = {}
