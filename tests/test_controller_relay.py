@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 from guidelube.clock import SimulatedClock
-from guidelube.controller.relay import RelayGuard
+from guidelube.controller.relay import RelayGuard, RelayReadOther
 from guidelube.controller.sdnotify import SdNotifier
 from guidelube.controller.shutdown import Shutdown
 
@@ -325,3 +325,30 @@ def test_a_relay_read_on_again_while_its_off_does_not_read_back_counts_as_on():
     assert clock.monotonic() - t0 == pytest.approx(40.0)
     assert g.delivered_s() == pytest.approx(40.0)
 
+
+
+@pytest.mark.parametrize("failure, possibly_on", [
+    (OSError("timeout: no reply to writing OFF"), False),
+    (RelayReadOther("exception: read-back shows ON after writing OFF"), True),
+])
+def test_an_off_unanswered_leaves_a_relay_read_back_off_off_but_one_read_on_is_possibly_on(
+        failure, possibly_on):
+    """A relay read back OFF and not commanded ON since is OFF when a later OFF write is not
+    answered (the module gone at a stop: `run` exited 1 for it); a read-back that reads it
+    ON is evidence of ON: possibly ON, retried, ON refused."""
+    clock = SimulatedClock(1_800_000_000.0)
+    fail = [False]
+
+    def write(on: bool) -> bool:
+        if fail[0]:
+            raise failure
+        return True
+
+    g = RelayGuard(write, clock, max_on_s=60.0, min_off_s=0.0)
+    assert g.force_off("start")
+    assert g.request(True)
+    assert not g.request(False)  # read back OFF
+    fail[0] = True
+    assert not g.force_off("shutdown")
+    assert g.is_on is possibly_on
+    assert (g.status.off_unconfirmed_s is not None) is possibly_on

@@ -239,3 +239,44 @@ def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time_by_run(
     assert rows[0][0] != "pumping", rows
     assert abs(rows[0][1] - st["pump_on_time_s"]) <= 1.0, (rows, st["pump_on_time_s"])
 
+
+@pytest.mark.parametrize("relay, rc_wanted", [
+    ("confirmed OFF", 0),  # read back OFF before the outage, not commanded ON since
+    ("confirmed ON", 1),  # in a pump phase: the stop cannot switch it OFF
+    ("OFF pending", 1),  # welded: its OFF did not read back
+])
+def test_run_stopped_with_the_pump_module_unreachable_exits_by_what_the_relay_last_read(
+        tmp_path, origin, relay, rc_wanted):
+    """A SIGTERM while the pump module does not answer: a relay read back OFF before the
+    outage and not commanded ON since is OFF (nothing but the box switches it ON), a clean
+    stop, exit 0 (it exited 1: the stop's unconfirmed OFF counted as possibly ON); a relay
+    last read ON, or whose OFF has not read back, is not: exit 1."""
+    sim = Sim(origin, *(["--fault", "relay-welded:3"] if relay == "OFF pending" else []))
+    run = None
+    try:
+        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
+                                                           "mode": "ordinary"},
+                           control={"ordinary_on_s": 10.0, "ordinary_off_s": 600.0},
+                           io={"devices": {"pump": {"timeout_s": 0.2, "retries": 0}}})
+        run = Run(cfg, origin)
+        wait_for(sim, lambda s: s["values"]["pump_relay"], machine_s=300.0, run=run)
+        if relay == "confirmed OFF":
+            wait_for(sim, lambda s: not s["values"]["pump_relay"], machine_s=60.0, run=run)
+            wait_machine(sim, 3.0)
+        elif relay == "confirmed ON":
+            wait_machine(sim, 3.0)
+        else:
+            st = wait_machine(sim, 14.0)  # the phase's OFF at 10 s did not apply
+            assert st["values"]["pump_relay"], st
+        if relay != "OFF pending":
+            sim.fault("device-offline:pump")
+            wait_machine(sim, 3.0)
+        rc, err = run.stop()
+        run = None
+    finally:
+        if run is not None:
+            run.stop()
+        sim.stop()
+    assert rc == rc_wanted, err[-2000:]
+    assert "Traceback" not in err
+    assert ("OFF not read back: exit 1" in err) == (rc_wanted == 1), err[-2000:]

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 
 from guidelube.clock import Clock
 from guidelube.controller.api import Link
-from guidelube.controller.relay import RelayGuard
+from guidelube.controller.relay import RelayGuard, RelayReadOther
 from guidelube.signals import Quality, Reading, SignalView, reads_as
 
 log = logging.getLogger(__name__)
@@ -51,8 +51,13 @@ class PumpDriver:
         """The guard's writer: True when the module reads back what was written."""
         r = self.io.write_coil(self.signal, on)
         if not reads_as(r, on):
-            # the guard keeps this as the relay's problem (status, alarm text)
-            raise OSError(f"{r.quality.value}: {r.detail or 'no detail'}")
+            # the guard keeps this as the relay's problem (status, alarm text); a read-back
+            # of the other state is evidence of it (the adapter keeps it as the coil's read)
+            last = getattr(self.io, "last", None)
+            seen = last([self.signal]).get(self.signal) if last is not None else r
+            other = reads_as(r, not on) or reads_as(seen, not on)
+            raise (RelayReadOther if other else OSError)(
+                f"{r.quality.value}: {r.detail or 'no detail'}")
         return True
 
     def request(self, want: bool) -> tuple[bool, bool]:

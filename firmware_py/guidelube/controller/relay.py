@@ -13,7 +13,9 @@ What the guard counts, whatever the bus does (docs/controller.md, "The pump rela
 - An OFF that does not read back leaves the relay "possibly ON": the watchdog thread
   retries it until it reads back, the status says so (`off_unconfirmed_s`), the controller
   raises `relay_unconfirmed` and drives the alarm output, and it is logged once when it
-  starts and once when it ends, not at every retry.
+  starts and once when it ends, not at every retry. Not an OFF written to a relay read back
+  OFF and not commanded ON since, unless its read-back reads it ON (`RelayReadOther`):
+  nothing but the box switches the relay ON, so a module that does not answer leaves it OFF.
 - Oil is what the relay did: `delivered_s()` is the relay's confirmed ON time, from the
   ON's read-back to the OFF's read-back (or to the last poll that read it ON, when a poll
   reads it OFF while the guard has it ON: the module dropped it), summed over every period.
@@ -35,8 +37,14 @@ from guidelube.clock import Clock
 
 log = logging.getLogger(__name__)
 
-# write(on) -> True when the read-back confirms the requested state
+# write(on) -> True when the read-back confirms the requested state; raises
+# RelayReadOther when the read-back read the relay in the other state
 WriteFn = Callable[[bool], bool]
+
+
+class RelayReadOther(OSError):
+    """A write whose read-back read the relay in the other state (a welded relay reads ON
+    after its OFF): evidence of the relay's state, unlike a module that did not answer."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,7 @@ class RelayGuard:
         self._off_since: float | None = None
         self._off_pending_since: float | None = None  # an OFF asked for, not read back
         self._problem = ""
+        self._read_other = False  # the last write's read-back read the other state
         self._stop = threading.Event()
         self._period_s = watchdog_period_s
         self._thread: threading.Thread | None = None
@@ -249,6 +258,11 @@ class RelayGuard:
                 self._off_pending_since = None
                 self._problem = ""
                 self.off_retries = 0
+            elif not self._on and not self._read_other:
+                # read back OFF before and not commanded ON since, and this write did not
+                # read it ON (the module did not answer): nothing but the box switches the
+                # relay ON, so it is still OFF (a stop with the module gone is clean)
+                self._problem = ""
             else:
                 self._on = True  # not read back: possibly ON
                 self._confirmed = False
@@ -303,12 +317,14 @@ class RelayGuard:
         return self.status.on
 
     def _safe_write(self, on: bool) -> bool:
+        self._read_other = False
         try:
             ok = bool(self._write(on))
             if not ok:
                 self._problem = f"write {'ON' if on else 'OFF'} not read back"
             return ok
         except Exception as exc:  # the I/O layer failed: never let that skip the guard
+            self._read_other = isinstance(exc, RelayReadOther)
             self._problem = f"write {'ON' if on else 'OFF'} failed: {exc}"
             return False
 
