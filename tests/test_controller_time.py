@@ -146,6 +146,7 @@ def test_a_relay_not_read_back_is_an_alarm_that_drives_the_alarm_output(loop_rig
     r = loop_rig()
     r.run_for(40)  # one cycle done, pausing: relay OFF and read back
     assert r.ctl.cycle.state.phase.value == "pausing"
+    assert r.ctl.relay.request(True)  # commanded ON: an OFF not read back may leave it ON
     real = r.io.write_coil
 
     def relay_read_back_fails(name, on):
@@ -167,6 +168,29 @@ def test_a_relay_not_read_back_is_an_alarm_that_drives_the_alarm_output(loop_rig
     assert r.io.coils["alarm_output"]
     r.io.write_coil = real
     r.run_for(2)
+    assert "relay_unconfirmed" not in r.store.active_codes()
+
+
+def test_an_off_not_answered_for_a_relay_read_back_off_and_not_commanded_on_is_no_alarm(
+        loop_rig):
+    """A relay read back OFF and not commanded ON since stays OFF when an OFF write gets
+    no answer (nothing but the box switches it ON): not possibly ON, no alarm."""
+    r = loop_rig()
+    r.run_for(40)  # one cycle done, pausing: relay OFF and read back
+    assert r.ctl.cycle.state.phase.value == "pausing"
+    real = r.io.write_coil
+
+    def no_reply(name, on):
+        if name != "pump_relay":
+            return real(name, on)
+        from guidelube.io.quality import Quality, Reading
+
+        return Reading(name, None, "", Quality.timeout, r.clock.time(), "no reply")
+
+    r.io.write_coil = no_reply
+    r.ctl.relay.force_off("test")
+    r.run_for(2)
+    assert not r.ctl.relay.is_on
     assert "relay_unconfirmed" not in r.store.active_codes()
 
 
