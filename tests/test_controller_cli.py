@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import sqlite3
 import subprocess
 import sys
 import textwrap
@@ -215,15 +216,34 @@ def _pumping(tmp_path):
         sim.stop()
 
 
-@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
-def test_signal_while_pumping_switches_the_relay_off_and_exits_0(tmp_path, sig):
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT", "SIGHUP", "SIGQUIT"])
+def test_signal_while_pumping_switches_the_relay_off_records_the_phase_and_exits_0(
+        tmp_path, sig):
+    """A clean stop mid-pump left its cycle `pumping` with 0 oil until the next start
+    repaired it: the shutdown path closes the phase with the relay's confirmed ON time and
+    stores its event/lube before it exits."""
     import signal as signals
 
     with _pumping(tmp_path) as (proc, sim):
+        deadline = time.monotonic() + 30
+        while sim.state()["pump_on_time_s"] < 4.0 and time.monotonic() < deadline:
+            time.sleep(0.02)  # polling the simulator: 4 machine s into the phase
         proc.send_signal(getattr(signals, sig))
         out, err = proc.communicate(timeout=20)
         assert proc.returncode == 0, err
         assert sim.served()["pump_relay"] is False
+        real_on_s = sim.state()["pump_on_time_s"]
+    db = sqlite3.connect(tmp_path / "state.db")
+    try:
+        rows = db.execute("SELECT cycle_no, status, on_s, oil_ml FROM cycles").fetchall()
+        lube = [json.loads(p) for (p,) in db.execute(
+            "SELECT payload FROM outbox WHERE kind = 'lube'")]
+    finally:
+        db.close()
+    assert len(rows) == 1 and rows[0][1] == "aborted", rows
+    assert abs(rows[0][2] - real_on_s) <= 2.0, (rows, real_on_s)  # within a poll
+    assert rows[0][3] == pytest.approx(rows[0][2] * 1.8, rel=1e-6)
+    assert [e["cycle_no"] for e in lube] == [1], lube
 
 
 def test_signals_that_would_kill_the_box_mid_pump_are_ignored_and_sigquit_stops_it_cleanly(

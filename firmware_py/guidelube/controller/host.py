@@ -94,6 +94,19 @@ class SafetyChecks(Base):
         t = replace(t, at=max(t.at, self.clock.monotonic()))
         self._end_cycle(self._delivered(t, now), now, between)
 
+    def _stop_phase(self) -> None:
+        """The shutdown path's step after the relay is OFF: a pump phase the stop cut (a
+        signal, a crash) ends now, aborted with the relay's confirmed ON time against its
+        plan (judge_delivery: the pause after it shortened), its record and event/lube
+        stored before the box exits; a phase waiting for its OFF is recorded as it is."""
+        now, mono = self.clock.time(), self.clock.monotonic()
+        why = f"stopped ({self.shutdown.reason or 'exit'}) in the pump phase"
+        cut = [replace(t, kind="cycle_aborted", on_s=t.decision.pri_s)
+               for t in self.cycle.stop_pumping(mono, why) if t.decision is not None]
+        if cut:
+            self._apply(cut, now)
+        self._flush_ending(now, force=True)
+
     def _delivered(self, t: Transition, now: float) -> Transition:
         """Oil is what the relay did (controller/safety.py): the phase's ON time and oil
         are the relay guard's confirmed ON time in it (also what an earlier process stored

@@ -161,7 +161,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
             self.shutdown.add("mqtt", self.link.close)
         self.shutdown.add("state", self.save_state)
         self.shutdown.add("notify", self.notifier.stopping)
-        self.shutdown.add("phase", lambda: self._flush_ending(self.clock.time(), force=True))
+        self.shutdown.add("phase", self._stop_phase)
         if not self.relay.start():
             log.error("pump relay OFF not confirmed at start; the watchdog keeps trying")
         now = self.clock.time()
