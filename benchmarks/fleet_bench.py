@@ -51,7 +51,7 @@ sys.path.insert(0, str(REPO / "tests"))
 import psycopg  # noqa: E402
 from fleet_load import START, Truth, messages  # noqa: E402
 from guidelube_tools.fleet.record import parse_message  # noqa: E402
-from guidelube_tools.fleet.store import Batch, PostgresStore  # noqa: E402
+from guidelube_tools.fleet.store import PG_OIL_ROLLUP, Batch, PostgresStore  # noqa: E402
 from mqtt_helpers import Broker  # noqa: E402
 from pg_helpers import PgCluster  # noqa: E402
 
@@ -206,13 +206,29 @@ def bench_ingest(pg: PgCluster, n_events: int) -> dict[str, float]:
     url = pg.url(db)
     msgs = [m for m in messages(500, 1, 288, 0, 7) if m[3] is not None][:n_events]
     rows = [parse_message(t, p, time.time()) for t, p, _r, _b in msgs]
-    store = PostgresStore(url)
     out: dict[str, float] = {}
-    t = time.perf_counter()
+    # the rollup with its packed row and covering key (schema 3) against version 2's plain
+    # one, alternated on fresh databases: what the packed row costs the recorders
+    rates: dict[str, list[float]] = {"batched": [], "batched_v2_rollup": []}
+    for name in ["batched_v2_rollup", "batched"] * 2:
+        other = pg.create_database()
+        PostgresStore(pg.url(other)).close()
+        if name == "batched_v2_rollup":
+            with psycopg.connect(pg.url(other), autocommit=True) as c:
+                c.execute("ALTER TABLE guidelube_oil_daily DROP CONSTRAINT"
+                          " guidelube_oil_daily_pkey, DROP COLUMN oil_packed,"
+                          " ADD PRIMARY KEY (machine, day)")
+        s = PostgresStore(pg.url(other), check=False)
+        t = time.perf_counter()
+        for i in range(0, len(rows), 1000):
+            s.write(Batch(events=rows[i:i + 1000]))  # type: ignore[arg-type]
+        rates[name].append(len(rows) / (time.perf_counter() - t))
+        s.close()
+        pg.drop_database(other)
+    out.update({k: statistics.mean(v) for k, v in rates.items()})
+    store = PostgresStore(url)
     for i in range(0, len(rows), 1000):
-        b = Batch(events=rows[i:i + 1000])  # type: ignore[arg-type]
-        store.write(b)
-    out["batched"] = len(rows) / (time.perf_counter() - t)
+        store.write(Batch(events=rows[i:i + 1000]))  # type: ignore[arg-type]
     t = time.perf_counter()
     for i in range(0, len(rows), 1000):
         store.write(Batch(events=rows[i:i + 1000]))  # type: ignore[arg-type]
@@ -349,6 +365,31 @@ def check(url: str, truth: Truth, published: dict[str, int], counts: list[dict[s
 
 
 # -- 3. the reports --------------------------------------------------------------------------
+# version 2's `oil_days` (the rollup's eleven columns a row, grouped by machine in Python):
+# the peer of the year's query
+PREVIOUS_OIL_ROLLUP = (
+    "SELECT machine, day::text, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
+    " cycles_other, oil_ul::float8 / 1000, baseline_ul::float8 / 1000, run_ms::float8 / 1000,"
+    " cycles_no_baseline FROM guidelube_oil_daily WHERE day >= %(first_full_day)s"
+)
+
+
+def _previous_by_machine_and_day(rows: list[Any]) -> list[Any]:
+    groups: dict[str, list[Any]] = {}
+    for row in rows:
+        group = groups.get(row[0])
+        if group is None:
+            groups[row[0]] = [row]
+        else:
+            group.append(row)
+    out: list[Any] = []
+    for machine in sorted(groups):
+        group = groups[machine]
+        group.sort()
+        out += group
+    return out
+
+
 def bench_reports(url: str, days: int) -> dict[str, float]:
     store = PostgresStore(url)
     out: dict[str, float] = {}
@@ -424,19 +465,28 @@ def bench_month(pg: PgCluster) -> dict[str, float]:
     return out
 
 
-def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, float]:
+def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, Any]:
     """A year: the rollup of 500 machines (182,500 rows) and raw events of a few machines."""
     db = pg.create_database()
     url = pg.url(db)
     PostgresStore(url).close()
     start = datetime(2026, 1, 1, tzinfo=UTC)
     with psycopg.connect(url, autocommit=True) as c:
+        # no autovacuum until the unvacuumed figures are taken (then VACUUM, below)
+        c.execute("ALTER TABLE guidelube_oil_daily SET (autovacuum_enabled = off)")
+        # the figures vary by machine and day (a constant row would make the same values
+        # 182,500 times); cycles 200-299, a tenth of them ordinary, one in 7 days with a
+        # shadow cycle, one in 11 with cycles without a baseline
         c.execute(
             "INSERT INTO guidelube_oil_daily (machine, day, site, cycles, cycles_smart,"
             " cycles_ordinary, cycles_shadow, cycles_other, oil_ul, baseline_ul, run_ms,"
             " cycles_no_baseline) SELECT 'm' || lpad(m::text, 3, '0'), %s::date + d,"
-            " 'site' || (m %% 4), 288, 230, 58, 0, 0, 288 * 30100, 288 * 30000, 288 * 300000, 0"
-            " FROM generate_series(0, 499) m, generate_series(0, 364) d"
+            " 'site' || (m %% 4), n, n - n / 10 - (d %% 7 = 0)::int, n / 10,"
+            " (d %% 7 = 0)::int, 0, n * 30100 + (m * 37 + d * 11) %% 9973,"
+            " (n - (m %% 11 = d %% 11)::int) * 30000, n * 300000 - m,"
+            " (m %% 11 = d %% 11)::int"
+            " FROM generate_series(0, 499) m, generate_series(0, 364) d,"
+            " LATERAL (SELECT 200 + (m * 7 + d * 3) %% 100 AS n) AS k"
             # in the order the recorders leave the rows: by day (each upsert writes a new row
             # version), the machines in no order within it
             " ORDER BY d, md5(m::text || '-' || d::text)", (start.date(),))
@@ -456,23 +506,49 @@ def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, float]:
         c.execute("ANALYZE")
         store = PostgresStore(url)
         since = start.timestamp()
-        # the peer: the same rows sorted whole (the store's way before it grouped them by
-        # machine), interleaved with the store's query so that both see the same load
-        from guidelube_tools.fleet.store import PG_OIL_ROLLUP
+        first = {"first_full_day": start.date()}
 
-        whole = PG_OIL_ROLLUP.format(machine="")
+        def previous() -> list[Any]:
+            # unprepared, as the store's query now is (psycopg prepares a query run 5 times:
+            # the query of one `fleet oil` command never is)
+            return _previous_by_machine_and_day(store.conn.execute(
+                PREVIOUS_OIL_ROLLUP, first, binary=True, prepare=False).fetchall())
 
-        def sorted_whole() -> None:
-            sorted(store.conn.execute(whole, {"first_full_day": start.date()},
-                                      binary=True).fetchall())
+        assert store.oil_days(since) == previous()  # the same numbers, the same order
 
-        grouped, peer = [], []
-        for _ in range(11):
-            grouped.append(median_ms(lambda: store.oil_days(since), 1))
-            peer.append(median_ms(sorted_whole, 1))
-        out = {"year_all_rollup_ms": statistics.median(grouped),
-               "year_all_rollup_sorted_whole_ms": statistics.median(peer),
-               "year_one_rollup_ms": median_ms(lambda: store.oil_days(since, "m007"), 21)}
+        backend = store.conn.execute("SELECT pg_backend_pid()").fetchone()[0]
+
+        def interleaved(n: int, name: str) -> None:
+            # the store's query and the previous one in turns, so that both see the same load;
+            # with the CPU each used, this process's and its server backend's (/proc), which
+            # the other sessions' load bends less than the wall time
+            walls: dict[str, list[float]] = {"rollup": [], "previous": []}
+            cpus = {"rollup": [0.0, 0.0], "previous": [0.0, 0.0]}
+            for _ in range(n):
+                for way, fn in (("rollup", lambda: store.oil_days(since)),
+                                ("previous", previous)):
+                    client, server = time.process_time(), cpu_s(backend)
+                    walls[way].append(median_ms(fn, 1))
+                    cpus[way][0] += time.process_time() - client
+                    cpus[way][1] += cpu_s(backend) - server
+            for way in walls:
+                out[f"year_all_{way}{name}_ms"] = statistics.median(walls[way])
+                out[f"year_all_{way}{name}_client_cpu_ms"] = cpus[way][0] / n * 1000
+                out[f"year_all_{way}{name}_server_cpu_ms"] = cpus[way][1] / n * 1000
+            out[f"load{name}"] = load_now()
+
+        # as written, before any vacuum: no visibility map, so no index-only scan (the
+        # planner reads the heap and sorts)
+        out: dict[str, Any] = {}
+        interleaved(5, "_unvacuumed")
+        # as autovacuum leaves a table (it vacuums on inserts too, PostgreSQL 13+)
+        c.execute("ALTER TABLE guidelube_oil_daily RESET (autovacuum_enabled)")
+        c.execute("VACUUM ANALYZE guidelube_oil_daily")
+        interleaved(11, "")
+        out["year_one_rollup_ms"] = median_ms(lambda: store.oil_days(since, "m007"), 21)
+        plan = c.execute("EXPLAIN (ANALYZE, FORMAT JSON) " + PG_OIL_ROLLUP.format(machine=""),
+                         first).fetchone()[0][0]
+        out["year_all_server_ms"] = plan["Execution Time"]
         raw_one = ("SELECT (time AT TIME ZONE 'UTC')::date, count(*), sum(oil_ml),"
                    " sum(baseline_ml) FROM guidelube_events WHERE machine = 'm007'"
                    " AND kind = 'lube' AND time >= %s GROUP BY 1")

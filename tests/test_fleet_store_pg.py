@@ -63,11 +63,11 @@ def test_db_init_makes_a_versioned_partitioned_schema_and_is_idempotent(
 ) -> None:
     assert main(["fleet", "db", "init", "--db", pg_url, "--json"]) == 0
     first = json.loads(capsys.readouterr().out)
-    assert (first["schema_before"], first["schema"]) == (0, 2)
+    assert (first["schema_before"], first["schema"]) == (0, 3)
     assert main(["fleet", "db", "init", "--db", pg_url, "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["schema_before"] == 2
+    assert json.loads(capsys.readouterr().out)["schema_before"] == 3
     assert main(["fleet", "db", "migrate", "--db", pg_url]) == 0
-    assert "already at schema version 2" in capsys.readouterr().out
+    assert "already at schema version 3" in capsys.readouterr().out
     with psycopg.connect(pg_url) as conn:
         kinds = dict(conn.execute(
             "SELECT relname, relkind::text FROM pg_class WHERE relname IN ('guidelube_events',"
@@ -78,7 +78,7 @@ def test_db_init_makes_a_versioned_partitioned_schema_and_is_idempotent(
             " 'guidelube_events'::regclass AND contype = 'p'").fetchone()
     assert kinds == {"guidelube_events": "p", "guidelube_telemetry": "p",
                      "guidelube_state": "p", "guidelube_oil_daily": "r"}
-    assert versions == [(2,)]  # init twice recorded one version
+    assert versions == [(3,)]  # init twice recorded one version
     assert pk is not None and "time" in pk[0]  # the partition column is in the unique key
 
 
@@ -185,7 +185,7 @@ def test_migrate_converts_a_version_1_events_table_into_partitions_and_the_rollu
     assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-10-01"]) == 2
     assert "run `guidelube fleet db migrate --db URL`" in capsys.readouterr().err
     assert main(["fleet", "db", "migrate", "--db", pg_url]) == 0
-    assert "migrated from 1 to schema version 2" in capsys.readouterr().out
+    assert "migrated from 1 to schema version 3" in capsys.readouterr().out
     assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-10-01", "--json"]) == 0
     rows = {(r["machine"], r["day"]): r for r in json.loads(capsys.readouterr().out)}
     assert set(rows) == {("m1", "2026-12-01"), ("m2", "2026-10-22")}
@@ -196,6 +196,109 @@ def test_migrate_converts_a_version_1_events_table_into_partitions_and_the_rollu
         level = conn.execute("SELECT level FROM guidelube_events WHERE event_id = 'm1-1'"
                              ).fetchone()
     assert level == (2,)
+
+
+# version 2's schema as the tool made it (before the rollup's packed row and covering key)
+V2_SCHEMA = [
+    "CREATE TABLE guidelube_schema (version integer NOT NULL, applied_at timestamptz NOT NULL"
+    " DEFAULT now(), note text NOT NULL)",
+    "CREATE TABLE guidelube_settings (name text PRIMARY KEY, value text NOT NULL)",
+    "CREATE TABLE guidelube_events (time timestamptz NOT NULL, event_id text NOT NULL,"
+    " site text NOT NULL, machine text NOT NULL, kind text NOT NULL, seq bigint NOT NULL,"
+    " mode text, level smallint, oil_ml double precision, baseline_ml double precision,"
+    " run_s double precision, payload jsonb, received_at timestamptz NOT NULL,"
+    " PRIMARY KEY (event_id, time)) PARTITION BY RANGE (time)",
+    "CREATE INDEX guidelube_events_machine_time ON guidelube_events (machine, time)",
+    "CREATE TABLE guidelube_oil_daily (machine text NOT NULL, day date NOT NULL,"
+    " site text NOT NULL, cycles bigint NOT NULL, cycles_smart bigint NOT NULL,"
+    " cycles_ordinary bigint NOT NULL, cycles_shadow bigint NOT NULL,"
+    " cycles_other bigint NOT NULL, oil_ul bigint NOT NULL, baseline_ul bigint NOT NULL,"
+    " run_ms bigint NOT NULL, cycles_no_baseline bigint NOT NULL, PRIMARY KEY (machine, day))",
+    "CREATE INDEX guidelube_oil_daily_day ON guidelube_oil_daily (day)",
+    "CREATE TABLE guidelube_telemetry (time timestamptz NOT NULL, machine text NOT NULL,"
+    " site text NOT NULL, sample_time timestamptz NOT NULL, seq bigint NOT NULL,"
+    " level smallint, pri_s double precision, im_a double precision, payload jsonb,"
+    " PRIMARY KEY (machine, time, site)) PARTITION BY RANGE (time)",
+    "CREATE TABLE guidelube_state (time timestamptz NOT NULL, machine text NOT NULL,"
+    " site text NOT NULL, sample_time timestamptz NOT NULL, online boolean NOT NULL,"
+    " payload jsonb NOT NULL, PRIMARY KEY (machine, time, site)) PARTITION BY RANGE (time)",
+    "CREATE TABLE guidelube_state_last (site text NOT NULL, machine text NOT NULL,"
+    " time timestamptz NOT NULL, online boolean NOT NULL, payload jsonb NOT NULL,"
+    " PRIMARY KEY (site, machine))",
+    "INSERT INTO guidelube_schema (version, note) VALUES (2, 'init')",
+]
+
+
+def test_migrate_gives_a_version_2_rollup_its_packed_rows_and_oil_answers_as_sqlite_does(
+    pg_url: str, tmp_path: Path, capsys: Any
+) -> None:
+    """A store made by version 2 (the rollup without `oil_packed`) migrates in place, and
+    `fleet oil --json` then prints, byte for byte, what the SQLite store fed the same events
+    prints (SQLite computes its figures from the rollup's columns); an event recorded after
+    the migration changes the day's packed row with its columns."""
+    with psycopg.connect(pg_url, autocommit=True) as conn:
+        for ddl in V2_SCHEMA:
+            conn.execute(ddl)
+    events = [lube(m, (d + 50) * 10 + i, DAY1 + d * DAY + i * 997.0, 9.0 + (i * 7 + d) % 40 / 3.0,
+                   mode=("smart", "ordinary", "shadow", "manual")[(i + d) % 4],
+                   baseline=(300.0 + i, 27.25) if i % 3 else None)
+            for m in ("m10", "m2", "M1") for d in range(-40, 3, 7) for i in range(1, 6)]
+    old = PostgresStore(pg_url, check=False)  # the writes are version 2's statements
+    old.write(batch_of(events))
+    old.close()
+    laptop = str(tmp_path / "events.db")
+    sqlite = open_store(laptop)
+    sqlite.write(batch_of(events))
+    sqlite.close()
+    # a report on the version 2 store says what to do
+    assert main(["fleet", "oil", "--db", pg_url, "--since", "2026-10-01"]) == 2
+    assert ("schema version 2, this tool needs 3: run `guidelube fleet db migrate --db URL`"
+            in capsys.readouterr().err)
+    assert main(["fleet", "db", "migrate", "--db", pg_url]) == 0
+    assert "migrated from 2 to schema version 3" in capsys.readouterr().out
+
+    def report(db: str, since: str, *more: str) -> str:
+        assert main(["fleet", "oil", "--db", db, "--since", since, "--json", *more]) == 0
+        return str(capsys.readouterr().out)
+
+    # whole days, a partial first day (a quarter past eight is after some events), a machine
+    for args in (("2026-10-01",), ("2026-11-10T08:15:00",), ("2026-10-01", "--machine", "m2")):
+        assert report(pg_url, *args) == report(laptop, *args), args
+    assert len(json.loads(report(pg_url, "2026-10-01"))) == 3 * 7
+    late = [lube("m2", 999, DAY1 + 2 * DAY + 600.0, 12.5, baseline=(600.0, 54.0))]
+    store = PostgresStore(pg_url)
+    store.write(batch_of(late))
+    store.close()
+    sqlite = open_store(laptop)
+    sqlite.write(batch_of(late))
+    sqlite.close()
+    after = report(pg_url, "2026-12-01", "--machine", "m2")
+    assert after == report(laptop, "2026-12-01", "--machine", "m2")
+    assert json.loads(after)[0]["cycles"] == 6
+    with psycopg.connect(pg_url) as conn:
+        key = conn.execute(
+            "SELECT pg_get_constraintdef(oid) FROM pg_constraint WHERE conrelid ="
+            " 'guidelube_oil_daily'::regclass AND contype = 'p'").fetchone()
+    assert key == ("PRIMARY KEY (machine, day) INCLUDE (oil_packed)",)
+
+
+def test_packed_rollup_rows_out_of_day_order_are_unpacked_in_day_order() -> None:
+    """The server aggregates a machine's packed days in the order of a sorted subquery,
+    which PostgreSQL does not promise; days that come otherwise are sorted on unpacking."""
+    import struct
+
+    from guidelube_tools.fleet.store import _unpack_oil_days
+
+    def day(n: int, cycles: int) -> bytes:  # days since 1970-01-01, as PG_OIL_PACK sends it
+        return struct.pack(">6q3dq", n, cycles, cycles, 0, 0, 0, 1.5 * cycles, 2.25, 60.0, 0)
+
+    dec1 = 20788  # 2026-12-01
+    rows = [("m2", day(dec1 + 1, 4) + day(dec1, 3)), ("m1", day(dec1 - 40, 1) + day(dec1, 2))]
+    assert [(m, d, c, oil) for m, d, c, *_x, oil, _b, _r, _n in _unpack_oil_days(rows)] == [
+        ("m1", "2026-10-22", 1, 1.5), ("m1", "2026-12-01", 2, 3.0),
+        ("m2", "2026-12-01", 3, 4.5), ("m2", "2026-12-02", 4, 6.0)]
+    with pytest.raises(ValueError):  # a row cut short is an error, not a shifted report
+        _unpack_oil_days([("m1", day(dec1, 2)[:-8])])
 
 
 def test_oil_reads_whole_days_from_the_rollup_and_a_partial_first_day_from_the_events(

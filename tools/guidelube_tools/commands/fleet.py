@@ -359,7 +359,7 @@ def _open_existing(db: str) -> Any:
 
 
 def run_db(args: argparse.Namespace) -> int:
-    from guidelube_tools.fleet.store import SCHEMA_VERSION, open_store, parse_setting
+    from guidelube_tools.fleet.store import open_store, parse_setting
 
     values: dict[str, str] = {}
     for item in getattr(args, "set", []):
@@ -394,7 +394,7 @@ def run_db(args: argparse.Namespace) -> int:
             dropped = store.prune(time.time())
             out = {"dropped": dropped}
         else:
-            out = {"schema": SCHEMA_VERSION, "settings": store.settings,
+            out = {"schema": store.version(), "settings": store.settings,
                    "rows": store.counts()}
             if hasattr(store, "partitions"):
                 out["partitions"] = [p for _t, p in store.partitions()]

@@ -24,14 +24,21 @@ from __future__ import annotations
 import json
 import math
 import sqlite3
+import sys
+from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, date, datetime
+from datetime import UTC, date, datetime, timedelta
+from itertools import repeat
+from operator import gt
 from typing import Any
 
 from guidelube.errors import GuidelubeError, InputError
 
-SCHEMA_VERSION = 2
+# PostgreSQL's schema: 3 added the rollup's packed row (`oil_packed`) and its covering key;
+# SQLite's file stays at 2 (it has no packed row: a laptop's store is small)
+SCHEMA_VERSION = 3
+SQLITE_SCHEMA_VERSION = 2
 
 # name -> (default, parser, meaning)
 SETTINGS: dict[str, tuple[str, str]] = {
@@ -174,7 +181,18 @@ class Store:
 
 
 # -- PostgreSQL ------------------------------------------------------------------------------
-PG_V2 = [
+# The rollup row as `fleet oil` reads it: ten big-endian 8-byte fields, the day (days since
+# 1970-01-01), the six counts as int8 and the three sums as float8 in ml and s (the values
+# the report was sent as columns before: `oil_ul::float8 / 1000`, exactly)
+PG_OIL_PACK = (
+    "int8send((day - date '1970-01-01')::int8) || int8send(cycles) || int8send(cycles_smart)"
+    " || int8send(cycles_ordinary) || int8send(cycles_shadow) || int8send(cycles_other)"
+    " || float8send(oil_ul::float8 / 1000) || float8send(baseline_ul::float8 / 1000)"
+    " || float8send(run_ms::float8 / 1000) || int8send(cycles_no_baseline)"
+)
+OIL_PACK_FIELDS = 10
+
+PG_SCHEMA = [
     "CREATE TABLE IF NOT EXISTS guidelube_schema (version integer NOT NULL,"
     " applied_at timestamptz NOT NULL DEFAULT now(), note text NOT NULL)",
     "CREATE TABLE IF NOT EXISTS guidelube_settings (name text PRIMARY KEY, value text NOT NULL)",
@@ -189,14 +207,18 @@ PG_V2 = [
     " (machine, time)",
     # one row per machine and day (a year of 500 machines is 182,500 rows), the cycles per
     # mode as columns; the sums in integer microlitres and milliseconds: exact, and the
-    # same whatever the order the events arrived in
+    # same whatever the order the events arrived in. `oil_packed` is the row as `fleet oil`
+    # reads it (PG_OIL_PACK), computed by the server on every upsert; the key covers it, so
+    # the fleet's year is read by an index-only scan in (machine, day) order and sent as one
+    # bytea a machine (benchmarks/RESULTS-fleet.md, section 3)
     "CREATE TABLE IF NOT EXISTS guidelube_oil_daily ("
     " machine text NOT NULL, day date NOT NULL, site text NOT NULL, cycles bigint NOT NULL,"
     " cycles_smart bigint NOT NULL, cycles_ordinary bigint NOT NULL,"
     " cycles_shadow bigint NOT NULL, cycles_other bigint NOT NULL,"
     " oil_ul bigint NOT NULL, baseline_ul bigint NOT NULL,"
     " run_ms bigint NOT NULL, cycles_no_baseline bigint NOT NULL,"
-    " PRIMARY KEY (machine, day))",
+    " oil_packed bytea GENERATED ALWAYS AS (" + PG_OIL_PACK + ") STORED,"
+    " PRIMARY KEY (machine, day) INCLUDE (oil_packed))",
     "CREATE INDEX IF NOT EXISTS guidelube_oil_daily_day ON guidelube_oil_daily (day)",
     # time is the start of the sample's downsampling interval: one row per machine and
     # interval, whichever recorder got it first
@@ -212,6 +234,13 @@ PG_V2 = [
     "CREATE TABLE IF NOT EXISTS guidelube_state_last ("
     " site text NOT NULL, machine text NOT NULL, time timestamptz NOT NULL,"
     " online boolean NOT NULL, payload jsonb NOT NULL, PRIMARY KEY (site, machine))",
+]
+# version 2 -> 3, in one transaction (the rollup is rewritten: the recorders wait)
+PG_MIGRATE_3 = [
+    "ALTER TABLE guidelube_oil_daily ADD COLUMN oil_packed bytea GENERATED ALWAYS AS ("
+    + PG_OIL_PACK + ") STORED",
+    "ALTER TABLE guidelube_oil_daily DROP CONSTRAINT guidelube_oil_daily_pkey, ADD PRIMARY KEY"
+    " (machine, day) INCLUDE (oil_packed)",
 ]
 PARTITIONED = ("guidelube_events", "guidelube_telemetry", "guidelube_state")
 MODES = ("smart", "ordinary", "shadow")  # the lube event's modes; anything else is "other"
@@ -283,19 +312,26 @@ PG_WRITE_STATE_LAST = (
     " %b::jsonb[]) ON CONFLICT (site, machine) DO UPDATE SET time = excluded.time,"
     " online = excluded.online, payload = excluded.payload WHERE excluded.time >= s.time"
 )
-# Oil per machine and day: whole days from the rollup (one row per machine and day), and
-# the first, partial day (when --since is not a midnight) from the raw events
+# Oil per machine and day: whole days from the rollup (its packed rows, a machine's days in
+# one bytea), and the first, partial day (when --since is not a midnight) from the raw
+# events, packed alike and put before the machine's whole days
+# The days are aggregated in the order the sorted subquery gives them (the key's index-only
+# scan): an ORDER BY inside string_agg made PostgreSQL 15 sort every machine's days again
+# (+40 % of the server's time); the order is checked when the rows are unpacked
 PG_OIL_ROLLUP = (
-    "SELECT machine, day::text, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
-    " cycles_other, oil_ul::float8 / 1000, baseline_ul::float8 / 1000, run_ms::float8 / 1000,"
-    " cycles_no_baseline FROM guidelube_oil_daily WHERE day >= %(first_full_day)s{machine}"
+    "SELECT machine, string_agg(oil_packed, '') FROM (SELECT machine, oil_packed"
+    " FROM guidelube_oil_daily WHERE day >= %(first_full_day)s{machine}"
+    " ORDER BY machine, day) AS d GROUP BY machine"
 )
 PG_OIL_PARTIAL = (
-    "SELECT machine, day::text, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
-    " cycles_other, oil_ul::float8 / 1000, baseline_ul::float8 / 1000, run_ms::float8 / 1000,"
-    " cycles_no_baseline FROM (SELECT " + PG_ROLLUP_AGG + " FROM guidelube_events"
-    " WHERE kind = 'lube' AND time >= %(since)s AND time < %(first_full)s{machine}"
-    " GROUP BY 1, 2) AS p (" + ROLLUP_COLUMNS + ")"
+    "SELECT machine, " + PG_OIL_PACK + " FROM (SELECT " + PG_ROLLUP_AGG
+    + " FROM guidelube_events WHERE kind = 'lube' AND time >= %(since)s"
+    " AND time < %(first_full)s{machine} GROUP BY 1, 2) AS p (" + ROLLUP_COLUMNS + ")"
+)
+PG_OIL_WITH_PARTIAL = (
+    "SELECT machine, coalesce(p.packed, '') || coalesce(r.packed, '')"
+    " FROM (" + PG_OIL_ROLLUP + ") AS r (machine, packed)"
+    " FULL JOIN (" + PG_OIL_PARTIAL + ") AS p (machine, packed) USING (machine)"
 )
 
 
@@ -304,25 +340,39 @@ def _pg_error_text(exc: Exception) -> str:
     return text[0] if text else type(exc).__name__
 
 
-def _by_machine_and_day(rows: list[Any]) -> list[Any]:
-    """The rows in (machine, day) order, sorted here and not in SQL (the server's sort of a
-    year of a fleet took longer than the rest of the query). The rollup's rows lie in no
-    useful order (each upsert writes a new row version where there is room: roughly by day,
-    the machines shuffled within it), which a sort of the whole list pays n log n for;
-    grouped by machine first, each machine's days come nearly in order and its sort is
-    about a pass (benchmarks/RESULTS-fleet.md, section 3)."""
-    groups: dict[str, list[Any]] = {}
-    for row in rows:
-        group = groups.get(row[0])
-        if group is None:
-            groups[row[0]] = [row]
+_EPOCH = date(1970, 1, 1)
+
+
+class _DayNames(dict[int, str]):
+    """Days since 1970-01-01 -> 'YYYY-MM-DD', each name made once (a year of the fleet names
+    365 days 182,500 times)."""
+
+    def __missing__(self, day: int) -> str:
+        name = self[day] = (_EPOCH + timedelta(days=day)).isoformat()
+        return name
+
+
+def _unpack_oil_days(rows: Sequence[tuple[Any, ...]]) -> list[OilDay]:
+    """(machine, its days packed by PG_OIL_PACK) -> the OilDay rows, ordered by machine and
+    day. The fields are cut out of the bytes by `array` (C loops) and zipped into the rows,
+    rather than each of the year's 2 M values being made by psycopg's loaders
+    (benchmarks/RESULTS-fleet.md, section 3)."""
+    n = OIL_PACK_FIELDS
+    names = _DayNames()
+    out: list[OilDay] = []
+    for machine, packed in sorted(rows):  # by machine as Python orders text, not a collation
+        ints, floats = array("q", packed), array("d", packed)
+        if sys.byteorder == "little":  # sent big-endian (network order)
+            ints.byteswap()
+            floats.byteswap()
+        days = ints[0::n]
+        machine_days = zip(repeat(machine, len(days)), map(names.__getitem__, days),
+                           ints[1::n], ints[2::n], ints[3::n], ints[4::n], ints[5::n],
+                           floats[6::n], floats[7::n], floats[8::n], ints[9::n], strict=True)
+        if any(map(gt, days, days[1:])):  # the aggregate did not keep the subquery's order
+            out += sorted(machine_days)
         else:
-            group.append(row)
-    out: list[Any] = []
-    for machine in sorted(groups):
-        group = groups[machine]
-        group.sort()
-        out += group
+            out += machine_days
     return out
 
 
@@ -399,7 +449,7 @@ class PostgresStore(Store):
         with self.conn.transaction():
             self.conn.execute("SELECT pg_advisory_xact_lock(727274)")
             if self.version() == 0:
-                for ddl in PG_V2:
+                for ddl in PG_SCHEMA:
                     self.conn.execute(ddl)
                 self._defaults()
                 self.conn.execute(
@@ -409,8 +459,9 @@ class PostgresStore(Store):
         return SCHEMA_VERSION
 
     def migrate(self) -> tuple[int, int]:
-        """Bring the schema to this tool's version: (from, to). Version 1's events are
-        copied into the partitioned table and counted into the rollup, in one transaction."""
+        """Bring the schema to this tool's version: (from, to), in one transaction. Version
+        1's events are copied into the partitioned table and counted into the rollup; version
+        2's rollup gets its packed row and covering key (the table is rewritten)."""
         before = self.version()
         if before == 0:
             return 0, self.init()
@@ -418,41 +469,54 @@ class PostgresStore(Store):
             return before, before
         with self.conn.transaction():
             self.conn.execute("SELECT pg_advisory_xact_lock(727274)")
-            self.conn.execute("ALTER TABLE guidelube_events RENAME TO guidelube_events_v1")
-            self.conn.execute("ALTER INDEX IF EXISTS guidelube_events_mt"
-                              " RENAME TO guidelube_events_v1_mt")
-            for ddl in PG_V2:
-                self.conn.execute(ddl)
-            self._defaults()
-            months = self.conn.execute(
-                "SELECT DISTINCT date_trunc('month', to_timestamp(time) AT TIME ZONE 'UTC')::date"
-                " FROM guidelube_events_v1"
-            ).fetchall()
-            for (m,) in months:
-                self._create_partition("guidelube_events", m)
-            num = "CASE WHEN jsonb_typeof(p->'{0}') = 'number' THEN (p->>'{0}')::float8 END"
+            before = self.version()  # another migrate may have run while this one waited
+            if before >= SCHEMA_VERSION:
+                return before, before
+            if before == 1:
+                self._migrate_from_1()
+            else:
+                for ddl in PG_MIGRATE_3:
+                    self.conn.execute(ddl)
             self.conn.execute(
-                "WITH old AS (SELECT *, payload::jsonb AS p FROM guidelube_events_v1),"
-                " ins AS (INSERT INTO guidelube_events (time, event_id, site, machine, kind,"
-                " seq, mode, level, oil_ml, baseline_ml, run_s, payload, received_at)"
-                " SELECT to_timestamp(time), event_id, site, machine, kind, seq, mode,"
-                " CASE WHEN jsonb_typeof(p->'level') = 'number' THEN"
-                " round((p->>'level')::numeric)::smallint END, oil_ml,"
-                f" CASE WHEN ({num.format('run_s')}) >= 0 THEN ({num.format('baseline_ml')})"
-                " END, CASE WHEN (" + num.format("baseline_ml") + ") >= 0 THEN ("
-                + num.format("run_s") + ") END,"
-                f" p - '{{{','.join(EVENT_COLUMNS)}}}'::text[],"
-                " to_timestamp(received_at) FROM old ON CONFLICT DO NOTHING"
-                " RETURNING time, site, machine, kind, mode, oil_ml, baseline_ml, run_s)"
-                " INSERT INTO guidelube_oil_daily (" + ROLLUP_COLUMNS + ")"
-                " SELECT " + PG_ROLLUP_AGG + " FROM ins WHERE kind = 'lube' GROUP BY 1, 2"
+                "INSERT INTO guidelube_schema (version, note) VALUES (%s, %s)",
+                (SCHEMA_VERSION, f"migrated from {before}"),
             )
-            self.conn.execute("DROP TABLE guidelube_events_v1")
-            self.conn.execute(
-                "INSERT INTO guidelube_schema (version, note) VALUES (%s, 'migrated from 1')",
-                (SCHEMA_VERSION,),
-            )
+        # the rewritten rollup has no visibility map yet: without it the key's index-only
+        # scan would visit the heap for every row until autovacuum came by
+        self.conn.execute("VACUUM (ANALYZE) guidelube_oil_daily")
         return before, SCHEMA_VERSION
+
+    def _migrate_from_1(self) -> None:
+        self.conn.execute("ALTER TABLE guidelube_events RENAME TO guidelube_events_v1")
+        self.conn.execute("ALTER INDEX IF EXISTS guidelube_events_mt"
+                          " RENAME TO guidelube_events_v1_mt")
+        for ddl in PG_SCHEMA:
+            self.conn.execute(ddl)
+        self._defaults()
+        months = self.conn.execute(
+            "SELECT DISTINCT date_trunc('month', to_timestamp(time) AT TIME ZONE 'UTC')::date"
+            " FROM guidelube_events_v1"
+        ).fetchall()
+        for (m,) in months:
+            self._create_partition("guidelube_events", m)
+        num = "CASE WHEN jsonb_typeof(p->'{0}') = 'number' THEN (p->>'{0}')::float8 END"
+        self.conn.execute(
+            "WITH old AS (SELECT *, payload::jsonb AS p FROM guidelube_events_v1),"
+            " ins AS (INSERT INTO guidelube_events (time, event_id, site, machine, kind,"
+            " seq, mode, level, oil_ml, baseline_ml, run_s, payload, received_at)"
+            " SELECT to_timestamp(time), event_id, site, machine, kind, seq, mode,"
+            " CASE WHEN jsonb_typeof(p->'level') = 'number' THEN"
+            " round((p->>'level')::numeric)::smallint END, oil_ml,"
+            f" CASE WHEN ({num.format('run_s')}) >= 0 THEN ({num.format('baseline_ml')})"
+            " END, CASE WHEN (" + num.format("baseline_ml") + ") >= 0 THEN ("
+            + num.format("run_s") + ") END,"
+            f" p - '{{{','.join(EVENT_COLUMNS)}}}'::text[],"
+            " to_timestamp(received_at) FROM old ON CONFLICT DO NOTHING"
+            " RETURNING time, site, machine, kind, mode, oil_ml, baseline_ml, run_s)"
+            " INSERT INTO guidelube_oil_daily (" + ROLLUP_COLUMNS + ")"
+            " SELECT " + PG_ROLLUP_AGG + " FROM ins WHERE kind = 'lube' GROUP BY 1, 2"
+        )
+        self.conn.execute("DROP TABLE guidelube_events_v1")
 
     def _defaults(self) -> None:
         for name, (default, _meaning) in SETTINGS.items():
@@ -611,10 +675,12 @@ class PostgresStore(Store):
                   "machine": machine}
         # no `machine = %s OR %s IS NULL`: a prepared plan could not use the index with it
         only = " AND machine = %(machine)s" if machine else ""
-        sql = PG_OIL_ROLLUP.format(machine=only)
-        if first_full > since:
-            sql += " UNION ALL " + PG_OIL_PARTIAL.format(machine=only)
-        return _by_machine_and_day(self.conn.execute(sql, params, binary=True).fetchall())
+        sql = PG_OIL_WITH_PARTIAL if first_full > since else PG_OIL_ROLLUP
+        # never prepared (psycopg prepares a query run 5 times on a connection): the plan
+        # for "day >= $1" PostgreSQL then keeps guesses a third of the rows, and sorted a
+        # year read through the day index (260 ms) instead of the key's index-only scan
+        return _unpack_oil_days(self.conn.execute(
+            sql.format(machine=only), params, binary=True, prepare=False).fetchall())
 
     def last_states(self, site: str | None = None) -> list[dict[str, Any]]:
         rows = self.conn.execute(
@@ -718,10 +784,10 @@ class SqliteStore(Store):
             elif version == 1:
                 # a laptop's file is migrated in place: one user, no downtime to plan
                 self.migrate()
-            elif version > SCHEMA_VERSION:
+            elif version > SQLITE_SCHEMA_VERSION:
                 raise GuidelubeError(
                     f"{path}: the fleet store has schema version {version}, newer than this "
-                    f"tool's {SCHEMA_VERSION}: upgrade guidelube-tools"
+                    f"tool's {SQLITE_SCHEMA_VERSION}: upgrade guidelube-tools"
                 )
             self.settings = self.read_settings()
         except sqlite3.Error as exc:
@@ -739,7 +805,7 @@ class SqliteStore(Store):
         version = self.version()
         if version == 1:
             return self.migrate()[1]
-        if version >= SCHEMA_VERSION:
+        if version >= SQLITE_SCHEMA_VERSION:
             return version
         self.conn.execute("BEGIN IMMEDIATE")
         try:
@@ -747,18 +813,18 @@ class SqliteStore(Store):
                 self.conn.execute(ddl)
             self._defaults()
             self.conn.execute("INSERT INTO guidelube_schema (version, note) VALUES (?, 'init')",
-                              (SCHEMA_VERSION,))
+                              (SQLITE_SCHEMA_VERSION,))
             self.conn.execute("COMMIT")
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
-        return SCHEMA_VERSION
+        return SQLITE_SCHEMA_VERSION
 
     def migrate(self) -> tuple[int, int]:
         before = self.version()
         if before == 0:
             return 0, self.init()
-        if before >= SCHEMA_VERSION:
+        if before >= SQLITE_SCHEMA_VERSION:
             return before, before
         self.conn.execute("BEGIN IMMEDIATE")
         try:
@@ -785,12 +851,12 @@ class SqliteStore(Store):
             self.conn.execute("DROP TABLE guidelube_events_v1")
             self.conn.execute(
                 "INSERT INTO guidelube_schema (version, note) VALUES (?, 'migrated from 1')",
-                (SCHEMA_VERSION,))
+                (SQLITE_SCHEMA_VERSION,))
             self.conn.execute("COMMIT")
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
-        return before, SCHEMA_VERSION
+        return before, SQLITE_SCHEMA_VERSION
 
     def _setting_now(self, name: str) -> str:
         row = self.conn.execute("SELECT value FROM guidelube_settings WHERE name = ?",
