@@ -142,7 +142,7 @@ class FaultAt:
     spec: str
     at_s: float
     until_s: float | None = None
-    alarm: str | None = None  # the alarm it must raise
+    alarm: str | None = None  # the alarm it must raise ("a|b": either)
     within_s: float | None = None  # after `at_s` (default: two polls)
 
 
@@ -301,7 +301,8 @@ def _run(sc: Scenario, cfg: Any, clock: SimulatedClock, sim: SimServer, ctl: Con
             out.append(f"t={t:.0f}: alarm output OFF while {sorted(codes)} active")
         # detection, with the alarm output ON at that poll
         for i, f in enumerate(sc.faults):
-            if f.alarm and i not in detect and f.at_s <= t and f.alarm in codes:
+            if (f.alarm and i not in detect and f.at_s <= t
+                    and set(f.alarm.split("|")) & codes):
                 detect[i] = t
                 if cfg.controller.signals.alarm_output and pump_reachable and \
                         not sim.machine.alarm_output:
@@ -371,7 +372,9 @@ FAULT_KINDS: list[tuple[str, str | None, str]] = [
     ("garbage-values:tc", "sensor_temperature", "poll"),
     ("low-level", "low_level", "debounce"),
     ("pressure-never-builds", "pressure_not_reached", "cycle"),
-    ("pressure-stuck-closed", "pressure_before_start", "cycle"),
+    # closed at the next pump start, or (closed in a pause) the pump seen running after
+    # the relay's OFF: relay_stuck, which keeps the pump OFF until acknowledged
+    ("pressure-stuck-closed", "pressure_before_start|relay_stuck", "cycle"),
     # issue 21: a Z clamp fallen off reads 0 A, good quality, while the spindle works
     ("signal-value:z_current:0", "sensor_current", "poll"),
     # a relay module restart: its outputs drop, its watchdog is armed again at the next

@@ -283,3 +283,39 @@ def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time(sim_rig
     assert real_on_s > 31.0, real_on_s  # the weld held it past its phase
     assert abs(cycle["on_s"] - real_on_s) <= 1.0, (cycle, real_on_s)
     assert cycle["oil_ml"] == pytest.approx(cycle["on_s"] * 1.8, rel=1e-6)
+
+
+def test_a_relay_stuck_after_its_off_is_not_switched_on_again_until_acknowledged(sim_rig):
+    """A relay whose contact welded (its module reads the output back OFF, the pump runs
+    on: the pressure switch says so) raised `relay_stuck`, and the next cycle switched it
+    ON again (no latch). The pump now stays OFF, in fault, until `alarm-ack`, which does
+    nothing while the switch still says the pump runs."""
+    r = sim_rig(default_schedule(job_s=3600.0), mode="ordinary",
+                faults=["relay-contact-welded:3"], controller={"poll_period_s": 1.0},
+                control={"ordinary_on_s": 10.0, "ordinary_off_s": 60.0},
+                supervision={"stuck_detect_s": 5.0})
+    r.run_for(30)  # the phase's OFF read back OFF; the pump ran on
+    assert r.sim.state()["values"]["pump_relay"] is False
+    assert "relay_stuck" in r.store.active_codes()
+    r.run_for(120)  # the next cycle was due 60 s after the first
+    assert [c["cycle_no"] for c in r.cycles()] == [1], r.cycles()
+    assert r.ctl.cycle.state.phase.value == "fault"
+    r.ctl.close()  # a restart keeps the latch
+    r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
+    r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
+                       mode="ordinary")
+    r.ctl.start()
+    r.run_for(70)
+    assert [c["cycle_no"] for c in r.cycles()] == [1]
+    assert "relay_stuck" in r.store.active_codes()
+    r.ctl.handle_command("alarm-ack", {})  # the pump still runs: stays latched
+    r.run_for(10)
+    assert [c["cycle_no"] for c in r.cycles()] == [1]
+    assert "relay_stuck" in r.store.active_codes()
+    r.sim.clear("relay-contact-welded")  # the contact lets go
+    r.run_for(10)  # the pressure is relieved (the pump's hold_s)
+    assert [c["cycle_no"] for c in r.cycles()] == [1]
+    assert r.ctl.handle_command("alarm-ack", {})["ok"]
+    r.run_for(5)
+    assert "relay_stuck" not in r.store.active_codes()
+    assert [c["cycle_no"] for c in r.cycles()] == [1, 2]

@@ -41,7 +41,7 @@ def test_the_fault_kinds_cover_every_fault_the_simulator_has():
 
     assert {spec.split(":")[0] for spec, _, _ in FAULT_KINDS} >= set(FAULT_NAMES) - {
         "loop-current",  # a 4-20 mA loop: the sim wiring has none (issue 14's profiles)
-        "relay-welded"}  # a relay that cannot be switched OFF: test_controller_sim.py
+        "relay-welded", "relay-contact-welded"}  # cannot switch OFF: test_controller_sim.py
 
 
 def test_a_fault_free_24_hour_mixed_shift_raises_no_alarm_and_never_runs_dry(tmp_path):
@@ -78,6 +78,6 @@ def test_a_24_hour_mixed_shift_with_random_faults_of_every_kind_keeps_the_invari
     sc = random_shift(seed)
     result = run_scenario(sc, tmp_path)
     assert result.violations == [], (result.violations, [(f.spec, f.at_s) for f in sc.faults])
-    assert {f.alarm for f in sc.faults if f.alarm} <= result.raised
+    assert all(set(f.alarm.split("|")) & result.raised for f in sc.faults if f.alarm)
     print(f"seed {seed}: {len(result.cycles)} cycles, records at most "
           f"{result.worst_oil_ml:.2f} ml from the pump at any poll")

@@ -529,22 +529,25 @@ class OverTemperatureSupervisor(Supervisor):
 # -- stuck relay ------------------------------------------------------------------------
 @dataclass
 class StuckRelaySupervisor(Supervisor):
+    """The pump runs (its pressure switch closed) `detect_s` after the relay read back OFF:
+    the relay did not go OFF (a welded contact) or the pump is wired past it. Latched: the
+    pump is in fault (not switched ON again, no cycle, no `lube-now`) until `alarm-ack`,
+    which releases it only when the last poll read the switch open (the pump stopped); an
+    ack while it still runs leaves the alarm and the fault. Kept across a restart."""
+
     name: ClassVar[str] = "relay_stuck"
     codes: ClassVar[tuple[str, ...]] = ("relay_stuck",)
     detect_s: float
     signal: str = ""  # the pressure switch: closed means the pump runs
-    stuck: bool = False
+    stuck: bool = False  # latched until acknowledged with the switch open
+    running: bool | None = None  # the switch at the last poll (None: unread)
     _running_since: float | None = None
 
     def on_poll(self, now: float, relay_off_since: float | None, running: bool | None) -> Verdict:
         """relay_off_since: when the relay was last switched OFF (None while ON)."""
-        if relay_off_since is None or running is None:
+        self.running = running
+        if relay_off_since is None or not running:
             self._running_since = None
-            return Verdict.OK
-        if not running:
-            self._running_since = None
-            if self.stuck:
-                self.stuck = False
             return Verdict.OK
         if self._running_since is None:
             self._running_since = now
@@ -559,12 +562,25 @@ class StuckRelaySupervisor(Supervisor):
 
     def poll(self, p: Poll, host: SupervisorHost) -> None:
         if self.on_poll(p.mono, p.relay_off_since, p.flag(self.signal)) is Verdict.ALARM:
-            host.alarm("relay_stuck",
-                       f"pressure switch closed {self.detect_s:g} s after the pump relay "
-                       "went OFF: relay stuck or pump wired past it")
+            what = (f"pressure switch closed {self.detect_s:g} s after the pump relay went "
+                    "OFF: relay stuck or pump wired past it; pump stopped until the alarm is "
+                    "acknowledged with the switch open")
+            host.alarm("relay_stuck", what)
             host.force_relay_off("stuck")
+            host.fault("relay_stuck", what)
         elif not self.stuck:
             host.clear("relay_stuck")
+
+    def acknowledged(self, code: str | None, host: SupervisorHost) -> None:
+        if not self.stuck or code not in (None, "relay_stuck") or self.running is not False:
+            return  # the pump still runs (or its switch is unread): stays latched
+        self.stuck = False
+        host.clear("relay_stuck")
+        host.release("relay_stuck")
+
+    def restore(self, saved: Mapping[str, Any] | None, fault_cause: str | None) -> None:
+        if fault_cause == "relay_stuck":
+            self.stuck = True  # stopped for a stuck relay before the restart: still latched
 
 
 # -- idle machine -----------------------------------------------------------------------

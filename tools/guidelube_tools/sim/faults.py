@@ -24,6 +24,11 @@
                                    period: the module acknowledges an OFF write and the relay
                                    stays ON (its read-back shows ON); the module's watchdog
                                    and a restart still drop it; cleared, the next OFF applies
+    relay-contact-welded[:SECONDS] the pump relay's contact welds SECONDS (default 0) into
+                                   each ON period: the module switches its output OFF and
+                                   reads it back OFF, the pump runs on (its pressure switch
+                                   says so); the watchdog and a restart do not drop it;
+                                   cleared, the contact lets go
 
 A spec is NAME or NAME:ARG[:ARG]. Unknown names or bad arguments are one-line errors.
 """
@@ -49,6 +54,7 @@ FAULT_NAMES = (
     "signal-value",
     "module-restart",
     "relay-welded",
+    "relay-contact-welded",
 )
 _NEEDS_DEVICE = ("device-offline", "slow-replies", "garbage-values", "module-restart")
 # faults that happen once when injected and are not kept active
@@ -100,9 +106,9 @@ def parse_fault(spec: str) -> Fault:
             if not 0 <= ma <= 30:
                 raise InputError(f"fault {spec!r}: MA must be within 0..30")
         return Fault(name, args[0], ma)
-    if name == "relay-welded":
+    if name in ("relay-welded", "relay-contact-welded"):
         if len(args) > 1:
-            raise InputError(f"fault {spec!r}: give relay-welded[:SECONDS]")
+            raise InputError(f"fault {spec!r}: give {name}[:SECONDS]")
         after = 0.0
         if args and args[0]:
             try:

@@ -56,6 +56,8 @@ class Machine:
         self.alarm_output = False
         # Set by the relay module: the time at which its watchdog drops the relay.
         self.relay_deadline: float | None = None
+        # relay-contact-welded: the module's output is OFF, the contact holds the pump ON
+        self.contact_welded = False
         self.watchdog_trips = 0
         self.lock = threading.RLock()
 
@@ -71,6 +73,9 @@ class Machine:
         self.pump.never_builds = f.has("pressure-never-builds")
         self.pump.switch_stuck_closed = f.has("pressure-stuck-closed")
         self.pump.force_low_level = f.has("low-level")
+        if self.contact_welded and not f.has("relay-contact-welded"):
+            self.contact_welded = False  # the weld lets go
+            self.pump.set_relay(False)
 
     def advance_to(self, t: float) -> None:
         with self.lock:
@@ -104,7 +109,7 @@ class Machine:
                 self._watchdog_drop()
 
     def _watchdog_drop(self) -> None:
-        self.pump.set_relay(False)
+        self.relay_off()
         self.watchdog_trips += 1
         self.relay_deadline = None
 
@@ -114,6 +119,18 @@ class Machine:
             if t is not None:
                 self.advance_to(t)
             self.pump.set_relay(on)
+
+    def relay_off(self) -> None:
+        """The relay module's output goes OFF (a write, its watchdog, a restart): the pump
+        stops, unless the relay-contact-welded fault holds its contact (SECONDS into the ON
+        period or later): then only the output reads OFF."""
+        with self.lock:
+            f = self.faults.get("relay-contact-welded")
+            if (f is not None and self.pump.relay_on
+                    and self.pump.run_s >= (f.seconds or 0.0) - 1e-9):
+                self.contact_welded = True
+            else:
+                self.pump.set_relay(False)
 
     def set_alarm_output(self, on: bool) -> None:
         with self.lock:
@@ -152,7 +169,7 @@ class Machine:
                 "temp_tb": s.temps_c[1],
                 "temp_tc": s.temps_c[2],
                 "temp_td": s.temps_c[3],
-                "pump_relay": self.pump.relay_on,
+                "pump_relay": self.pump.relay_on and not self.contact_welded,
                 "pressure_switch": self.pump.pressure_switch,
                 "low_level_switch": self.pump.low_level_switch,
                 "alarm_output": self.alarm_output,

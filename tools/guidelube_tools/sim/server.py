@@ -226,7 +226,7 @@ class SimServer:
         self._coils[dm.name].clear()
         for p in dm.points:
             if p.signal == "pump_relay":
-                self.machine.pump.set_relay(False)
+                self.machine.relay_off()
             elif p.signal == "alarm_output":
                 self.machine.set_alarm_output(False)
         if dm.name == self._relay_device:
@@ -554,8 +554,11 @@ class SimServer:
                 on = bool(int(v) & (1 << p.bit)) if p.bit is not None else bool(v)
                 on = on != p.invert
                 if p.signal == "pump_relay":
-                    if on or not self._welded():  # a welded relay stays ON
-                        self.machine.pump.set_relay(on)
+                    if on:
+                        self.machine.contact_welded = False
+                        self.machine.pump.set_relay(True)
+                    elif not self._welded():  # a welded relay stays ON
+                        self.machine.relay_off()
                 else:
                     self.machine.set_alarm_output(on)
         return True
