@@ -297,3 +297,19 @@ def test_trainer_docs_first_example_works_from_a_clone(tmp_path: Path) -> None:
     assert (tmp_path / "friction.json").stat().st_size > 1000
     for cmd in _quick_use_commands():  # every example's data, not only the first
         assert (repo / cmd[cmd.index("--data") + 1]).is_file()
+
+
+def test_search_full_searches_the_fuzzy_setups_the_gate_leaves_out(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    base = ["train", "--data", str(DATA / "table_5_1_current.csv"), "--inputs", INPUTS,
+            "--target", "IZ_A", "--json", "--no-progress"]
+    assert main([*base, "--output", str(tmp_path / "auto.json")]) == 0
+    auto = json.loads(capsys.readouterr().out)
+    assert main([*base, "--output", str(tmp_path / "full.json"), "--search", "full"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert auto["metrics"]["setups_gated"] == 39 and auto["metrics"]["setups"] == 7
+    assert any("--search full" in n for n in auto["notes"])
+    assert full["metrics"]["setups_gated"] == 0 and full["metrics"]["setups"] == 43
+    assert auto["metrics"]["setup"] == full["metrics"]["setup"] == "linear regression"
+    a, f = load_fis(tmp_path / "auto.json"), load_fis(tmp_path / "full.json")
+    assert a.provenance.options["search"] == "auto" and f.provenance.options["search"] == "full"
+    assert a.rules == f.rules

@@ -20,7 +20,7 @@ from guidelube_tools.anfis.export import to_fis_model  # noqa: E402
 from guidelube_tools.anfis.folds import grouped_folds  # noqa: E402
 from guidelube_tools.anfis.hybrid import train as hybrid_train  # noqa: E402
 from guidelube_tools.anfis.init import genfis_grid  # noqa: E402
-from guidelube_tools.anfis.select import Candidate, Estimate, consequent_count  # noqa: E402
+from guidelube_tools.anfis.select import GATE_FACTOR, Candidate, Estimate, consequent_count  # noqa: E402
 from guidelube_tools.anfis.trainer import (  # noqa: E402
     TrainOptions,
     cv_of,
@@ -405,15 +405,35 @@ def test_a_search_the_user_narrowed_is_not_raced() -> None:
     assert out.metrics["setups_raced"] == 0 and not any("racing" in n for n in out.notes)
 
 
-def test_default_training_reports_the_raced_setups() -> None:
+def test_the_gate_leaves_out_the_fuzzy_search_on_the_source_data_and_says_so() -> None:
+    # the source's friction table: the probes are 1.57x the power law, over GATE_FACTOR
     out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                     target="FKZ_N"))
+    probes = [s for s in out.scores if not s.candidate.is_baseline]
+    assert len(probes) == 3 and all(s.candidate.iterations == 1 for s in probes)
+    assert min(s.rmse for s in probes) > GATE_FACTOR * out.scores[0].rmse
+    assert out.metrics["setups"] == 7 and out.metrics["setups_gated"] == 39
+    assert any("39 fuzzy set-ups not searched" in n and "--search full" in n for n in out.notes)
+    assert out.fis.provenance.options["search"] == "auto"
+    # --search full: every fuzzy set-up, the same model
+    full = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
+                                     target="FKZ_N", full_search=True))
+    assert full.metrics["setups_gated"] == 0 and full.metrics["setups"] == 43
+    assert full.fis.provenance.options["search"] == "full"
+    assert full.metrics["setup"] == out.metrics["setup"]
+    assert full.fis.rules == out.fis.rules and full.fis.inputs == out.fis.inputs
+
+
+def test_default_training_reports_the_raced_setups() -> None:
+    out = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
+                                    target="FKZ_N", full_search=True))
     assert out.metrics["setups"] == 43 and out.metrics["setups_raced"] > 0
     assert out.metrics["setups_searched"] == len(out.scores) < 199
     assert any(f"{out.metrics['setups_raced']} of the 39 fuzzy set-ups stopped" in n for n in out.notes)
     assert "among 43 set-ups" in (out.fis.description or "")
     assert out.fis.provenance.options["racing"] is True
-    # --no-racing: every set-up at every count, the same choice, and the file says so
+    # --no-racing: every set-up at every count (no gate either), the same choice, and the
+    # file says so
     full = run_training(TrainOptions(data=str(DATA / "table_4_6_friction.csv"), inputs=INPUTS,
                                      target="FKZ_N", racing=False))
     assert full.metrics["setups_searched"] == 199 and full.metrics["setups_raced"] == 0
@@ -502,3 +522,37 @@ def test_a_large_plain_fit_starts_from_nested_subsamples_and_ends_no_worse_than_
     weighted = lm.train_batch([init.copy()], x, y, folds, 4, ridge=1e-9)
     assert weighted is not None
     assert np.allclose(weighted[0].model.predict(x), cold[0].model.predict(x), rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_distinct_and_quantiles_equal_numpys_to_the_bit(seed: int) -> None:
+    # the trainer's np.unique and np.quantile without numpy.ma (anfis/data.py)
+    from guidelube_tools.anfis.data import distinct, quantiles
+
+    rng = np.random.default_rng(seed)
+    for n in (1, 2, 3, 48, 124, 5000):
+        a = rng.normal(size=n) * rng.uniform(0.1, 1e3)
+        qs = np.concatenate([[0.0, 0.5, 0.9, 0.95, 1.0], rng.uniform(0, 1, 5)])
+        assert np.array_equal(quantiles(a, qs), np.quantile(a, qs))
+        levels = np.round(a, 1)
+        assert np.array_equal(distinct(levels), np.unique(levels))
+
+
+def test_batched_baseline_continuations_equal_the_fold_by_fold_fit() -> None:
+    # the search's baselines in one batched solve (baselines.continuations) against the
+    # closed form fitted fold by fold, on the source's folds and on a fold that leaves one
+    # input a single level (no span: the batch falls back to the fold's own fit)
+    from guidelube_tools.anfis.baselines import continuation, continuations
+    from guidelube_tools.anfis.select import extrapolation_folds, make_folds
+
+    data = read_dataset(str(DATA / "table_5_1_current.csv"), INPUTS, "IZ_A")
+    random, grouped = make_folds(data.x, INPUTS, 8, 0)
+    trains = [f.train for f in [*random, *grouped, *extrapolation_folds(data.x, INPUTS, 0)]]
+    trains.append(data.x[:, 1] == data.x[:, 1].min())  # one level of depth: span 0
+    for name in ("linear", "quadratic", "power", "power_pairs"):
+        with np.errstate(all="ignore"):
+            batch = continuations(name, data.x, data.y, np.stack(trains))
+            alone = np.stack([continuation(name, data.x[t], data.y[t], data.x)
+                              for t in trains[:-1]])
+        assert np.allclose(batch[:-1], alone, rtol=1e-6, atol=1e-9), name
+        assert not np.isfinite(batch[-1]).all()  # that fold scores inf, the search goes on

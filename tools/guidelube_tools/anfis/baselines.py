@@ -142,6 +142,52 @@ _CLOSED_FORMS = {"linear": (False, "linear"), "quadratic": (False, "quadratic"),
                  "power": (True, "linear"), "power_pairs": (True, "pairs")}
 
 
+def continuations(name: str, x: FloatArray, y: FloatArray, trains: FloatArray) -> FloatArray:
+    """Baseline `name` fitted on each fold's training rows (`trains`: (F, N) bool) and
+    evaluated by its closed form on every row: (F, N), as `continuation` fold by fold, in
+    one batched solve (the search scores every baseline on 40-odd folds). A fold whose
+    system numpy cannot solve in the batch (an input with one level in it: no span) is
+    fitted alone, as `continuation` does, and is NaN where that fails too."""
+    if name not in _CLOSED_FORMS:
+        raise ValueError(f"no baseline {name!r}")
+    logs, terms = _CLOSED_FORMS[name]
+    z = np.log(x) if logs else x
+    w = trains.astype(np.float64)
+    inside = trains[:, :, None]
+    lo = np.where(inside, z[None], np.inf).min(axis=1)
+    span = np.where(inside, z[None], -np.inf).max(axis=1) - lo
+    zn = (z[None] - lo[:, None, :]) / span[:, None, :]  # (F, N, n)
+    n = z.shape[1]
+    pairs = _pairs(n) if terms == "quadratic" else _cross_pairs(n) if terms == "pairs" else []
+    cols = [np.ones(zn.shape[:2]), *(zn[:, :, i] for i in range(n)),
+            *(zn[:, :, i] * zn[:, :, j] for i, j in pairs)]
+    a = np.stack(cols, axis=-1)  # (F, N, P)
+    rows = w.sum(axis=1)
+    mean = (w * y).sum(axis=1) / rows
+    aw = a * w[:, :, None]
+    gram = np.matmul(aw.transpose(0, 2, 1), a)
+    gram[:, np.arange(a.shape[2]), np.arange(a.shape[2])] += (
+        max(BASELINE_RIDGE, 1e-12) * rows)[:, None]
+    rhs = np.matmul(aw.transpose(0, 2, 1), (y[None] - mean[:, None])[:, :, None])
+    try:
+        coef = np.linalg.solve(gram, rhs)[:, :, 0]
+    except np.linalg.LinAlgError:
+        coef = None
+    if coef is None or not np.all(np.isfinite(coef)):
+        return np.stack([_alone(name, x[t], y[t], x) for t in trains])
+    coef[:, 0] += mean
+    return np.matmul(a, coef[:, :, None])[:, :, 0]
+
+
+def _alone(name: str, x: FloatArray, y: FloatArray, at: FloatArray) -> FloatArray:
+    """One fold's continuation; NaN where numpy cannot solve it (the fold then scores inf,
+    so the baseline loses it instead of stopping the search)."""
+    try:
+        return continuation(name, x, y, at)
+    except np.linalg.LinAlgError:
+        return np.full(at.shape[0], np.nan)
+
+
 def continuation(name: str, x: FloatArray, y: FloatArray, at: FloatArray) -> FloatArray:
     """Baseline `name` fitted on x, y, evaluated by its own closed form at `at` (inside
     the range the same values as its FIS form; outside it, the polynomial's continuation,
@@ -155,5 +201,6 @@ def continuation(name: str, x: FloatArray, y: FloatArray, at: FloatArray) -> Flo
     return _poly_value(x, y, at, terms)
 
 
-__all__ = ["BASELINES", "BASELINE_LABELS", "LOG_BASELINES", "continuation", "fit_linear",
+__all__ = ["BASELINES", "BASELINE_LABELS", "LOG_BASELINES", "continuation", "continuations",
+           "fit_linear",
            "fit_power", "fit_power_pairs", "fit_quadratic", "quadratic_value"]

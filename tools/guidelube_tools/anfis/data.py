@@ -20,6 +20,36 @@ from guidelube.errors import DataFileError
 from guidelube_tools.anfis.mfs import FloatArray
 
 
+def distinct(values: np.ndarray) -> np.ndarray:
+    """np.unique(values) of a finite 1-D array, by one sort: numpy 2's np.unique without
+    options imports numpy.ma (17 ms of a default 48-row train) to ask whether the array is
+    masked."""
+    s = np.sort(np.asarray(values).reshape(-1))
+    if s.size < 2:
+        return s
+    keep = np.empty(s.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
+def quantiles(values: np.ndarray, qs: list[float] | np.ndarray) -> np.ndarray:
+    """np.quantile(values, qs) of a finite array (its default, linear method, with its
+    interpolation to the bit), by one sort: numpy 2's np.quantile calls np.unique, which
+    imports numpy.ma (see distinct)."""
+    s = np.sort(np.asarray(values, dtype=np.float64).reshape(-1))
+    q = np.asarray(qs, dtype=np.float64)
+    pos = (s.size - 1) * q
+    lo = np.floor(pos).astype(np.intp)
+    hi = np.minimum(lo + 1, s.size - 1)
+    t = pos - lo
+    a, b = s[lo], s[hi]
+    diff = b - a
+    out = a + diff * t
+    np.subtract(b, diff * (1 - t), out=out, where=t >= 0.5)  # numpy's _lerp
+    return out
+
+
 @dataclass(frozen=True)
 class Dataset:
     x: FloatArray  # (N, n) inputs in the order asked for

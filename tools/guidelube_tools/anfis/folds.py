@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from guidelube_tools.anfis.data import distinct, quantiles
 from guidelube_tools.anfis.mfs import FloatArray
 
 MAX_LEVELS = 12
@@ -69,11 +70,11 @@ def fold_ids(n_rows: int, folds: int, seed: int) -> np.ndarray:
 
 def level_groups(column: FloatArray) -> tuple[np.ndarray, list[str]]:
     """Group id per row (0 = lowest level or bin) and a label per group."""
-    values = np.unique(column)
+    values = distinct(column)
     if values.size <= MAX_LEVELS:
         ids = np.searchsorted(values, column)
         return ids, [f"{v:g}" for v in values]
-    edges = np.quantile(column, np.linspace(0, 1, CONTINUOUS_BINS + 1)[1:-1])
+    edges = quantiles(column, np.linspace(0, 1, CONTINUOUS_BINS + 1)[1:-1])
     ids = np.searchsorted(edges, column, side="right")
     bounds = [float(column.min()), *map(float, edges), float(column.max())]
     labels = [f"{bounds[k]:g}..{bounds[k + 1]:g}" for k in range(CONTINUOUS_BINS)]

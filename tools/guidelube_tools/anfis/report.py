@@ -327,7 +327,8 @@ def metrics_markdown(outcome: TrainOutcome) -> str:
                 seen.add(key)
                 best.append(s)
         lines += ["", f"## Set-ups by {m.get('selected_by') or 'CV'} error (best first, each at "
-                  f"its best LM iteration count, top 15 of {len(best)} set-ups; "
+                  f"its best LM iteration count, "
+                  f"{'top 15 of ' if len(best) > 15 else 'all '}{len(best)} set-ups; "
                   f"{len(outcome.scores)} scores)", "", *head]
         lines += [row(s) for s in best[:15]]
     lines += ["", "Plots: rmse_per_epoch.png, mfs_*.png, surface_*.png, predicted_vs_actual.png", ""]

@@ -35,8 +35,9 @@ from guidelube_tools.anfis.baselines import (
     BASELINES,
     LOG_BASELINES,
     MAX_QUADRATIC_INPUTS,
-    continuation,
+    continuations,
 )
+from guidelube_tools.anfis.data import distinct, quantiles
 from guidelube_tools.anfis.folds import (
     Fold,
     extrapolation_folds,
@@ -65,6 +66,16 @@ ITERATION_CHOICES = (1, 2, 3, 5, 10)
 # takes a third of the default search's time (the [4 3 4] grids never come within 2x).
 RACE_AFTER = 3
 RACE_FACTOR = 2.0
+# The gate (the default search): after the baselines, the fuzzy set-ups cheapest to score
+# (gate_probes: the zero-order Gaussian grids of 2 and 3 MFs per input and the first-order
+# [2 2 2] one, each at its initial premise with the consequents solved, one LM iteration:
+# a least squares per fold) are scored, and the rest of the fuzzy search runs only when the
+# best of them comes within GATE_FACTOR of the best baseline's ranking error. On the
+# source's 48 rows they are 1.42-1.57x the regressions and no fuzzy set-up wins (the search
+# was nine tenths of a default train: issue 29); on 300 synthetic 48-row data sets
+# (benchmarks/train_gate.py) every one where a fuzzy set-up won had a probe within 1.29x.
+GATE_FACTOR = 1.3
+GATE_RIDGE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -179,7 +190,7 @@ class Estimate:
         a = np.abs(self.residual)
         if not np.all(np.isfinite(a)):
             return {"p50": math.inf, "p90": math.inf, "p95": math.inf, "max": math.inf}
-        q = np.quantile(a, [0.5, 0.9, 0.95])
+        q = quantiles(a, [0.5, 0.9, 0.95])
         return {"p50": float(q[0]), "p90": float(q[1]), "p95": float(q[2]), "max": float(a.max())}
 
     def subset(self, mask: np.ndarray) -> Estimate:
@@ -282,7 +293,7 @@ def default_candidates(x: FloatArray) -> list[Candidate]:
     lost to the linear regression on the grouped estimate (and swung far on the random
     one), and they were a third of the search's time. `--mf` asks for one all the same."""
     n_rows, n_in = x.shape
-    own = tuple(int(min(4, max(2, len(np.unique(x[:, i]))))) for i in range(n_in))
+    own = tuple(int(min(4, max(2, distinct(x[:, i]).size))) for i in range(n_in))
     shapes: list[tuple[int, ...]] = []
     for shape in ((2,) * n_in, (3,) * n_in, own):
         if shape not in shapes and math.prod(shape) <= MAX_GRID_RULES:
@@ -355,9 +366,8 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
     if first.is_baseline:
         # the closed form: outside a fold's range (extrapolation folds) the continuation
         with np.errstate(all="ignore"):
-            return [{0: np.stack([continuation(first.init, x[f.train], y[f.train], x)
-                                  for f in folds])}
-                    for _ in group]
+            pred = continuations(first.init, x, y, np.stack([f.train for f in folds]))
+            return [{0: pred} for _ in group]
     if first.log_inputs:
         x = np.log(x)  # the model's coordinates: every fold trains and predicts on ln x
     if optimiser == "lm":
@@ -365,9 +375,19 @@ def fold_predictions(group: list[Candidate], x: FloatArray, y: FloatArray, folds
         span = (x.max(axis=0) - lo).astype(np.float64)
         if first.init == "fcm":
             raw = genfis_fcm_batch([x[f.train] for f in folds], first.clusters, first.order, seed)
+            inits = [renormalised(m, lo, span) for m in raw]
         else:
-            raw = [first.initial(x[f.train], seed) for f in folds]
-        inits = [renormalised(m, lo, span) for m in raw]
+            # a grid's initial premise depends only on the training range, which most
+            # folds share (the random and interior ones: the whole range): built once per
+            # range (the batch never changes the models it is given)
+            by_range: dict[bytes, Anfis] = {}
+            inits = []
+            for f in folds:
+                xt = x[f.train]
+                key = xt.min(axis=0).tobytes() + xt.max(axis=0).tobytes()
+                if key not in by_range:
+                    by_range[key] = renormalised(first.initial(xt, seed), lo, span)
+                inits.append(by_range[key])
         weights = np.stack([f.train.astype(np.float64) for f in folds])
         g = len(group)
         ridges = np.repeat([c.ridge for c in group], len(folds))
@@ -510,6 +530,10 @@ class Selection:
     scores: list[CvScore]  # evaluated candidates, best first
     interrupted: bool
     raced: list[Candidate] = field(default_factory=list)  # stopped after RACE_AFTER iterations
+    # the gate closed: the fuzzy set-ups not searched, and the best probe's ranking error
+    # over the best baseline's
+    gated: list[Candidate] = field(default_factory=list)
+    gate_ratio: float | None = None
 
     @property
     def best(self) -> CvScore:
@@ -520,15 +544,29 @@ def make_folds(x: FloatArray, names: list[str], folds: int, seed: int) -> tuple[
     return random_folds(x.shape[0], folds, seed), grouped_folds(x, names, seed)
 
 
+def gate_probes(candidates: list[Candidate]) -> list[Candidate]:
+    """The gate's probes among the candidates: their Gaussian grids of 2 and 3 MFs per
+    input of zero order and of 2 MFs of first order, at GATE_RIDGE, on x itself, each at
+    one LM iteration (the initial premise, consequents solved). The data's own grid is
+    not one (on the source's, [4 3 4]: 48 rules, the dearest probe, and never the best on
+    the synthetic sets)."""
+    return [c.with_iterations(1) for c in candidates
+            if c.init == "grid" and c.mf_type == "gaussmf" and c.ridge == GATE_RIDGE
+            and not c.transform and not c.iterations and set(c.mf_counts) <= {2, 3}
+            and (c.order == 0 or set(c.mf_counts) == {2})]
+
+
 def select(
     candidates: list[Candidate], x: FloatArray, y: FloatArray, *, folds: int, epochs: int,
     seed: int, names: list[str] | None = None, optimiser: str = "lm",
     on_candidate: Callable[[int, CvScore], None] | None = None,
-    should_stop: Callable[[], bool] | None = None, race: bool = False,
+    should_stop: Callable[[], bool] | None = None, race: bool = False, gate: bool = False,
 ) -> Selection:
     """Score every candidate on the same folds; best (lowest ranking RMSE) first, the
     baselines scored before the rest. Stopping keeps the candidates scored so far. With
-    `race` (LM), a set-up far behind the best so far stops early (RACE_AFTER)."""
+    `race` (LM), a set-up far behind the best so far stops early (RACE_AFTER). With `gate`
+    (LM), the fuzzy set-ups are searched only when a probe comes near the best baseline
+    (GATE_FACTOR); when it does not, the probes' scores stand for them."""
     labels = names or [f"x{i + 1}" for i in range(x.shape[1])]
     random, grouped = make_folds(x, labels, folds, seed)
     # extreme levels held out only beside interior ones (a grid to interpolate on), and
@@ -546,7 +584,26 @@ def select(
     interrupted = False
     k = 0
     raced: list[Candidate] = []
+    gated = False
     for group in groups.values():
+        if gate and optimiser == "lm" and not gated and not group[0].is_baseline:
+            gated = True  # the baselines are scored: probe once, before the first fuzzy group
+            verdict = _gate(candidates, scores, x, y, random, grouped, extrapolation, epochs,
+                            seed, should_stop)
+            if verdict is None:
+                interrupted = True
+                break
+            if verdict[0]:
+                probes, ratio = verdict
+                fuzzy = [c for c in ordered if not c.is_baseline]
+                scores += probes
+                for _ in fuzzy:
+                    if on_candidate is not None:
+                        on_candidate(k, min(probes, key=lambda s: s.rmse))
+                    k += 1
+                scores.sort(key=lambda s: (s.rmse, complexity(s.candidate)))
+                return Selection(scores=scores, interrupted=False, gated=fuzzy,
+                                 gate_ratio=ratio)
         best = min((sc.rmse for sc in scores), default=None) if race else None
         found = cross_validate(group, x, y, random, grouped, epochs, seed, optimiser,
                                should_stop, race_against=best, extrapolation=extrapolation)
@@ -565,6 +622,28 @@ def select(
     # ties (common for the ridges that do not bind) go to the simpler model
     scores.sort(key=lambda s: (s.rmse, complexity(s.candidate)))
     return Selection(scores=scores, interrupted=interrupted, raced=raced)
+
+
+def _gate(candidates: list[Candidate], scores: list[CvScore], x: FloatArray, y: FloatArray,
+          random: list[Fold], grouped: list[Fold], extrapolation: list[Fold], epochs: int,
+          seed: int, should_stop: Callable[[], bool] | None,
+          ) -> tuple[list[CvScore], float] | None:
+    """The gate: (the probes' scores, the best over the best baseline's) when it is closed
+    (no probe within GATE_FACTOR), ([], ratio) when the fuzzy search is to run; None if
+    stopped. Open when there is no baseline or no probe to judge by."""
+    best = min((sc.rmse for sc in scores if sc.candidate.is_baseline), default=math.inf)
+    probes = gate_probes(candidates)
+    if not probes or not math.isfinite(best) or best <= 0:
+        return [], math.nan
+    found: list[CvScore] = []
+    for probe in probes:
+        got = cross_validate(probe, x, y, random, grouped, min(1, epochs), seed,
+                             should_stop=should_stop, extrapolation=extrapolation)
+        if got is None:
+            return None
+        found += got
+    ratio = min(sc.rmse for sc in found) / best
+    return (found if ratio > GATE_FACTOR else []), ratio
 
 
 def complexity(c: Candidate) -> int:
@@ -621,6 +700,6 @@ def fit(candidate: Candidate, x: FloatArray, y: FloatArray, epochs: int, seed: i
 
 __all__ = ["OPTIMISERS", "Candidate", "CvScore", "Estimate", "Selection", "cross_validate",
            "all_positive", "baseline_candidates", "extrapolation_folds", "ranking_error",
-           "RACE_AFTER", "RACE_FACTOR", "default_candidates", "fit", "fold_predictions", "fold_ids",
+           "GATE_FACTOR", "RACE_AFTER", "RACE_FACTOR", "default_candidates", "gate_probes", "fit", "fold_predictions", "fold_ids",
            "make_folds", "mape_pct",
            "select"]

@@ -23,12 +23,13 @@ from guidelube import __version__
 from guidelube.errors import GuidelubeError, InputError
 from guidelube.fis import FisModel
 
-from guidelube_tools.anfis.data import Dataset, read_dataset
+from guidelube_tools.anfis.data import Dataset, distinct, read_dataset
 from guidelube_tools.anfis.export import to_fis_model
 from guidelube_tools.anfis.hybrid import TrainResult
 from guidelube_tools.anfis.lm import DEFAULT_ITERATIONS
 from guidelube_tools.anfis.network import Anfis
 from guidelube_tools.anfis.select import (
+    GATE_FACTOR,
     OPTIMISERS,
     RACE_AFTER,
     RACE_FACTOR,
@@ -91,6 +92,9 @@ class TrainOptions:
     name: str | None = None
     optimiser: str | None = None  # "lm" (default) or "matlab" (the --faithful one)
     racing: bool = True  # the default search races (select.RACE_AFTER); --no-racing
+    # the default search's fuzzy set-ups whatever the gate says (select.GATE_FACTOR;
+    # --search full)
+    full_search: bool = False
 
     def effective_optimiser(self) -> str:
         if self.optimiser is not None:
@@ -259,6 +263,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     racing = opt.racing and not narrowed(opt)  # a search the user narrowed is not raced
     scores: list[CvScore] = []
     raced: list[Candidate] = []
+    gated: list[Candidate] = []
     cv: CvScore | None = None
     if data.x.shape[0] >= 4:
         prog.stage("cross-validating set-ups" if len(candidates) > 1 else "cross-validating",
@@ -270,8 +275,14 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         selection = select(search, cv_x, cv_y, folds=folds, epochs=cv_epochs,
                            seed=opt.seed, names=names, optimiser=optimiser,
                            on_candidate=lambda k, s: prog.advance(), should_stop=should_stop,
-                           race=racing)
-        scores, raced = selection.scores, selection.raced
+                           race=racing, gate=racing and not opt.full_search)
+        scores, raced, gated = selection.scores, selection.raced, selection.gated
+        if gated:
+            probes = [s for s in scores if not s.candidate.is_baseline]
+            notes.append(f"{len(gated)} fuzzy set-ups not searched: the best of "
+                         f"{len(probes)} probes (their initial premises, consequents solved) "
+                         f"scored {selection.gate_ratio:.2f}x the best baseline's ranking error, "
+                         f"over the gate's {GATE_FACTOR:g}x (--search full searches them)")
         if raced:
             notes.append(f"{len(raced)} of the {len(search) - len(baseline_candidates(data.x))} "
                          f"fuzzy set-ups stopped after {RACE_AFTER} LM iterations (racing): their "
@@ -353,6 +364,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
         "setups_searched": len(scores),  # scores: a set-up at each LM iteration count
         "setups": len({sc.candidate.with_iterations(0) for sc in scores}),
         "setups_raced": len(raced),
+        "setups_gated": len(gated),  # fuzzy set-ups the gate left out (select.GATE_FACTOR)
         "optimiser": optimiser,
         "epochs": epochs,
         "epochs_run": result.epochs_run,
@@ -391,6 +403,7 @@ def run_training(opt: TrainOptions, progress: Progress | None = None,
     }
     if not opt.faithful:  # the source's set-up has no search to race
         options["racing"] = racing
+        options["search"] = "full" if opt.full_search else "auto"
     if optimiser == "matlab":
         options["initial_step"] = 0.01
     provenance = {
@@ -581,7 +594,7 @@ def _unique_rows(x: np.ndarray) -> np.ndarray:
         codes += inverse.reshape(-1)
         values.append(v)
     else:
-        keys = np.unique(codes)
+        keys = distinct(codes)
         out = np.empty((keys.size, x.shape[1]))
         for i in range(x.shape[1] - 1, -1, -1):
             out[:, i] = values[i][keys % values[i].size]
@@ -604,7 +617,7 @@ def _unique_rounded(x: np.ndarray, lo: np.ndarray, step: np.ndarray) -> np.ndarr
     for i in range(x.shape[1]):
         code *= base
         code += np.rint((x[:, i] - lo[i]) / step[i]).astype(np.int64)
-    keys = np.unique(code)
+    keys = distinct(code)
     digits = np.empty((keys.size, x.shape[1]), dtype=np.int64)
     for i in range(x.shape[1] - 1, -1, -1):
         digits[:, i] = keys % base
@@ -616,7 +629,7 @@ def training_domain(x: np.ndarray, names: list[str]) -> dict[str, Any]:
     """The distinct input conditions trained on; for larger data a deduplicated subset
     rounded to 1/64 of each input's span (then a seeded sample if still too many)."""
     # an input with more distinct values than the file holds: the rows have more too
-    many = any(np.unique(x[:, i]).size > DOMAIN_POINTS for i in range(x.shape[1]))
+    many = any(distinct(x[:, i]).size > DOMAIN_POINTS for i in range(x.shape[1]))
     points = _unique_rows(x) if not many else None
     if points is None or points.shape[0] > DOMAIN_POINTS:
         lo = x.min(axis=0)

@@ -76,6 +76,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-racing", dest="racing", action="store_false",
                    help="score every set-up of the default search at every LM iteration "
                         "count (by default one over twice the best after 3 iterations stops)")
+    p.add_argument("--search", choices=("auto", "full"), default="auto",
+                   help="auto (default): the fuzzy set-ups only when one of a few probes "
+                        "comes within 1.3x of the best regression; full: always")
     p.add_argument("--cv-epochs", type=int, help="epochs per CV fit (default: --epochs)")
     p.add_argument("--seed", type=int, default=0, help="seed of folds and FCM (default 0)")
     p.add_argument("--role", help="model role: current or friction (inferred for IZ_A, FKZ_N)")
@@ -201,7 +204,7 @@ def handle_train(args: argparse.Namespace) -> int:
         order=args.order, ridge=args.ridge, init=args.init, clusters=args.clusters,
         seed=args.seed, folds=args.folds, cv_epochs=args.cv_epochs, role=args.role,
         output_name=args.output_name, input_names=args.input_names, name=args.name,
-        optimiser=args.optimiser, racing=args.racing,
+        optimiser=args.optimiser, racing=args.racing, full_search=args.search == "full",
     )
     stop = _StopFlag()
     previous = signal.signal(signal.SIGINT, stop.handler)
