@@ -323,7 +323,9 @@ def test_a_relay_read_on_again_while_its_off_does_not_read_back_counts_as_on():
     off_applies[0] = True
     assert g.force_off("retry")  # t0 + 40: the OFF reads back
     assert clock.monotonic() - t0 == pytest.approx(40.0)
-    assert g.delivered_s() == pytest.approx(40.0)
+    # the OFF was pending: the relay went OFF after its last read of ON (t0 + 25), not at
+    # this read-back (less oil recorded, never more)
+    assert g.delivered_s() == pytest.approx(25.0)
 
 
 

@@ -281,7 +281,8 @@ def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time(sim_rig
             r.run_for(2.0)
     cycle, real_on_s = _first_recorded(r, 200.0)
     assert real_on_s > 31.0, real_on_s  # the weld held it past its phase
-    assert abs(cycle["on_s"] - real_on_s) <= 1.0, (cycle, real_on_s)
+    # within a poll, never more: it went OFF after the last poll that read it ON
+    assert real_on_s - 1.0 - 1e-6 <= cycle["on_s"] <= real_on_s + 1e-6, (cycle, real_on_s)
     assert cycle["oil_ml"] == pytest.approx(cycle["on_s"] * 1.8, rel=1e-6)
 
 

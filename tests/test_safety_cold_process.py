@@ -211,17 +211,18 @@ def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time_by_run(
     """A relay welded 3 s into a 30 s phase (the module acknowledges the OFF, the relay
     reads back ON and stays ON until the module's watchdog drops it, 10 s unfed) was
     recorded near its OFF request: 20-25 s for 29-30 s ON (a third cold attack). `run`
-    records the simulator's real ON time within a poll."""
+    records the simulator's real ON time within a poll, never more (at x5: the relay
+    guard's retries, 50 ms of wall time, are a quarter of a machine second)."""
     from safety_process_support import db_rows
 
     db = tmp_path / "state.db"
-    sim = Sim(origin, "--fault", "relay-welded:3")
+    sim = Sim(origin, "--fault", "relay-welded:3", speed=SLOW)
     run = None
     try:
         cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
                                                            "mode": "ordinary"},
                            control={"ordinary_on_s": 30.0, "ordinary_off_s": 600.0})
-        run = Run(cfg, origin)
+        run = Run(cfg, origin, speed=SLOW)
         wait_for(sim, lambda s: s["pump_starts"] >= 1 and not s["values"]["pump_relay"],
                  machine_s=300.0, run=run)
         wait_machine(sim, 5.0)
@@ -237,7 +238,8 @@ def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time_by_run(
     assert st["pump_starts"] == 1 and len(rows) == 1, (st, rows)
     assert st["pump_on_time_s"] > 35.0, st  # the weld held it past its phase
     assert rows[0][0] != "pumping", rows
-    assert abs(rows[0][1] - st["pump_on_time_s"]) <= 1.0, (rows, st["pump_on_time_s"])
+    real_s = st["pump_on_time_s"]
+    assert real_s - 1.0 <= rows[0][1] <= real_s + 0.05, (rows, real_s)  # 0.05: two clocks
 
 
 @pytest.mark.parametrize("relay, rc_wanted", [

@@ -20,7 +20,9 @@ What the guard counts, whatever the bus does (docs/controller.md, "The pump rela
   ON's read-back to the OFF's read-back (or to the last poll that read it ON, when a poll
   reads it OFF while the guard has it ON: the module dropped it), summed over every period.
   Polls that could not read it between two reads of ON count as ON when no ON was written
-  between them (nothing but the box switches the relay ON).
+  between them (nothing but the box switches the relay ON); an OFF that was pending ends
+  the period at the last read of ON (an OFF write's read-back of ON included), not at the
+  read-back of OFF: the module dropped it between (less oil recorded, never more).
   A refused ON (min_off_s, an OFF not read back, a trip) adds nothing; a stall of the loop
   with the relay ON adds all of it. The loop records a phase's ON time and oil from the
   difference of two readings, never from the plan.
@@ -246,7 +248,11 @@ class RelayGuard:
             ok = self._safe_write(False)
             now = self._clock.monotonic()
             if ok:
-                self._close_period(now)
+                # an OFF pending until now: the relay went OFF after its last read of ON
+                # (the module's watchdog, the weld letting go), not at this read-back
+                pending = self._off_pending_since is not None
+                self._close_period(self._seen_on_at if pending and self._seen_on_at is not None
+                                   else now)
                 if self._on or self._off_since is None:
                     self._off_since = now
                 if self._off_pending_since is not None:
@@ -264,6 +270,8 @@ class RelayGuard:
                 # relay ON, so it is still OFF (a stop with the module gone is clean)
                 self._problem = ""
             else:
+                if self._read_other and self._on_confirmed_at is not None:
+                    self._seen_on_at = now  # its read-back read it ON: ON until now
                 self._on = True  # not read back: possibly ON
                 self._confirmed = False
                 if self._off_pending_since is None:
