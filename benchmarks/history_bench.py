@@ -18,6 +18,9 @@ windows; a day: ~270 cycles). Both end now, so "today" and the last 7 days hold 
   first poll, beside the loop, so this is what READY and the first poll wait for; "start-up"
   is the check inside the open, as before.
 - status: `guidelube status --json --db FILE` as a process, wall time, median.
+- start-up with the quick_check deferred on a third file: the year with the day's half-day
+  shadow trial instead of 7 days (the shadow ledger the first state document carries
+  reads the trial's cycles: it grows with the trial, not with the year).
 Each ratio is year / day, measured in the same run; the target is <= 1.2.
 """
 
@@ -113,6 +116,11 @@ def main() -> int:
         t = time.perf_counter()
         counts = make_history_db(year, 365.0, end=end)
         print(f"year database: {counts} in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+    # the year with the day's half-day shadow trial: what start-up reads of the shadow
+    # ledger grows with the trial (7 days in the year), not with the year
+    year_trial = tmp / "year-half-day-trial.db"
+    if not year_trial.exists():
+        make_history_db(year_trial, 365.0, end=end, shadow_days=0.5)
     dbs = {"day": day, "year": year}
     servers = {k: _hmi(v, tmp) for k, v in dbs.items()}
     bases = {k: "http://{}:{}".format(*s.address) for k, s in servers.items()}
@@ -120,6 +128,7 @@ def main() -> int:
         m: {"day": [], "year": []} for m in ("GET /history", "start-up",
                                             "start-up, quick_check deferred",
                                             "status --json")}
+    trial: list[float] = []
     try:
         for k in dbs:  # warm: the page's first read opens its connection
             get_history_s(bases[k])
@@ -131,6 +140,7 @@ def main() -> int:
                 results["start-up, quick_check deferred"][k].append(
                     start_up_s(db, tmp, integrity=False))
                 results["status --json"][k].append(status_s(db))
+            trial.append(start_up_s(year_trial, tmp, integrity=False))
     finally:
         for s in servers.values():
             s.close()
@@ -144,6 +154,10 @@ def main() -> int:
     for m, r in results.items():
         d, y = statistics.median(r["day"]), statistics.median(r["year"])
         print(f"| {m} (median) | {d * 1000:.1f} ms | {y * 1000:.1f} ms | {y / d:.2f} |")
+    d = statistics.median(results["start-up, quick_check deferred"]["day"])
+    y = statistics.median(trial)
+    print(f"| start-up, quick_check deferred, the year with the day's half-day shadow trial"
+          f" (median) | {d * 1000:.1f} ms | {y * 1000:.1f} ms | {y / d:.2f} |")
     if not a.keep:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0

@@ -151,3 +151,19 @@ def test_history_counters_read_the_newest_days_only(tmp_path):
     conn.close()
     assert len(days) >= 30 and sorted(got["day"]) == days[-8:]
     assert got["total"]["all"]["oil_ml"] == total and set(got["level"]) == set("12345")
+
+
+def test_the_shadow_ledger_sums_its_trial_through_its_expression_index(history, traced):
+    # the first state document carries the ledger: its whole-trial level mix and sums go
+    # through cycles_shadow (the ledger's json_extract expressions, indexed)
+    from guidelube.state.shadow import shadow_ledger
+
+    conn = sqlite3.connect(str(history))
+    doc = shadow_ledger(conn, 1_800_000_100.0)
+    conn.close()
+    assert doc["cycles"] > 0 and doc["levels"]
+    ro = sqlite3.connect(f"file:{history}?mode=ro", uri=True)
+    plans = [" / ".join(r[3] for r in ro.execute("EXPLAIN QUERY PLAN " + sql))
+             for sql in dict.fromkeys(traced) if "GROUP BY lvl" in sql]
+    ro.close()
+    assert plans and all("INDEX cycles_shadow" in p for p in plans), plans
