@@ -320,3 +320,27 @@ def test_a_relay_stuck_after_its_off_is_not_switched_on_again_until_acknowledged
     r.run_for(5)
     assert "relay_stuck" not in r.store.active_codes()
     assert [c["cycle_no"] for c in r.cycles()] == [1, 2]
+
+
+def test_a_relay_whose_off_reads_back_on_is_not_switched_on_again_until_acknowledged(
+        sim_rig):
+    """A welded relay (its OFF acknowledged, read back ON) ran on until the module's
+    watchdog dropped it, and the next cycle switched it ON again, to run past its phase
+    again (no latch). Its OFF reading back ON is `relay_stuck`, latched: no cycle until
+    `alarm-ack` with the relay read back OFF."""
+    r = sim_rig(default_schedule(job_s=3600.0), mode="ordinary", faults=["relay-welded:3"],
+                controller={"poll_period_s": 1.0},
+                control={"ordinary_on_s": 10.0, "ordinary_off_s": 30.0})
+    r.run_for(14)  # the phase's OFF at 12 s read back ON
+    assert r.sim.state()["values"]["pump_relay"] is True
+    assert r.ctl.handle_command("alarm-ack", {})["ok"]  # the relay still ON: stays latched
+    r.run_for(100)  # the module's watchdog dropped it; the next cycle was due at 42 s
+    assert r.sim.state()["pump_starts"] == 1
+    assert [c["cycle_no"] for c in r.cycles()] == [1]
+    assert "relay_stuck" in r.store.active_codes()
+    assert r.ctl.cycle.state.phase.value == "fault"
+    r.sim.clear("relay-welded")  # repaired
+    assert r.ctl.handle_command("alarm-ack", {})["ok"]
+    r.run_for(5)
+    assert "relay_stuck" not in r.store.active_codes()
+    assert r.sim.state()["pump_starts"] == 2

@@ -324,7 +324,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         values, problems = self.signals.judged(names)
         return Poll(now=now, mono=self.clock.monotonic(), values=values, problems=problems,
                     pumping=self.cycle.pump_on and self.relay.is_on,
-                    relay_off_since=self.relay.off_since)
+                    relay_off_since=self.relay.off_since, relay_read_on=self.relay.read_on)
 
     def _observe(self, now: float) -> None:
         sig = self.sig

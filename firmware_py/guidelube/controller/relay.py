@@ -321,6 +321,13 @@ class RelayGuard:
             return None if self._on else self._off_since
 
     @property
+    def read_on(self) -> bool:
+        """An OFF is pending and the last write's read-back read the relay ON: it did not
+        go OFF (welded, or a module that acknowledges OFF and does not apply it)."""
+        with self._lock:
+            return self._off_pending_since is not None and self._read_other
+
+    @property
     def is_on(self) -> bool:
         return self.status.on
 

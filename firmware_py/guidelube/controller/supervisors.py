@@ -62,6 +62,7 @@ class Poll:
     problems: Mapping[str, str | None]
     pumping: bool
     relay_off_since: float | None
+    relay_read_on: bool = False  # an OFF pending whose read-back read the relay ON
 
     def value(self, name: str) -> float | None:
         return self.values.get(name) if name else None
@@ -529,11 +530,13 @@ class OverTemperatureSupervisor(Supervisor):
 # -- stuck relay ------------------------------------------------------------------------
 @dataclass
 class StuckRelaySupervisor(Supervisor):
-    """The pump runs (its pressure switch closed) `detect_s` after the relay read back OFF:
-    the relay did not go OFF (a welded contact) or the pump is wired past it. Latched: the
-    pump is in fault (not switched ON again, no cycle, no `lube-now`) until `alarm-ack`,
-    which releases it only when the last poll read the switch open (the pump stopped); an
-    ack while it still runs leaves the alarm and the fault. Kept across a restart."""
+    """The relay did not go OFF: its OFF read back ON (welded, or a module that
+    acknowledges OFF and does not apply it), or the pump runs (its pressure switch closed)
+    `detect_s` after the relay read back OFF (a welded contact, a pump wired past it).
+    Latched: the pump is in fault (not switched ON again, no cycle, no `lube-now`) until
+    `alarm-ack`, which releases it only when the last poll had the relay read back OFF and
+    the switch (if there is one) read open; an ack before that leaves the alarm and the
+    fault. Kept across a restart."""
 
     name: ClassVar[str] = "relay_stuck"
     codes: ClassVar[tuple[str, ...]] = ("relay_stuck",)
@@ -541,6 +544,7 @@ class StuckRelaySupervisor(Supervisor):
     signal: str = ""  # the pressure switch: closed means the pump runs
     stuck: bool = False  # latched until acknowledged with the switch open
     running: bool | None = None  # the switch at the last poll (None: unread)
+    relay_off: bool = False  # the relay read back OFF at the last poll
     _running_since: float | None = None
 
     def on_poll(self, now: float, relay_off_since: float | None, running: bool | None) -> Verdict:
@@ -561,6 +565,14 @@ class StuckRelaySupervisor(Supervisor):
         return Verdict.OK
 
     def poll(self, p: Poll, host: SupervisorHost) -> None:
+        self.relay_off = p.relay_off_since is not None
+        if p.relay_read_on and not self.stuck:
+            self.stuck = True
+            what = ("pump relay read back ON after its OFF: relay stuck (welded?); pump "
+                    "stopped until the alarm is acknowledged with the relay read back OFF")
+            host.alarm("relay_stuck", what)
+            host.fault("relay_stuck", what)  # the guard retries the OFF meanwhile
+            return
         if self.on_poll(p.mono, p.relay_off_since, p.flag(self.signal)) is Verdict.ALARM:
             what = (f"pressure switch closed {self.detect_s:g} s after the pump relay went "
                     "OFF: relay stuck or pump wired past it; pump stopped until the alarm is "
@@ -572,8 +584,9 @@ class StuckRelaySupervisor(Supervisor):
             host.clear("relay_stuck")
 
     def acknowledged(self, code: str | None, host: SupervisorHost) -> None:
-        if not self.stuck or code not in (None, "relay_stuck") or self.running is not False:
-            return  # the pump still runs (or its switch is unread): stays latched
+        if (not self.stuck or code not in (None, "relay_stuck") or not self.relay_off
+                or (self.signal and self.running is not False)):
+            return  # the relay or the pump may still be ON (or unread): stays latched
         self.stuck = False
         host.clear("relay_stuck")
         host.release("relay_stuck")
