@@ -113,9 +113,11 @@ class Client:
 REQUEST = b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
 
 
-def client_main(port: int, connections: int, seconds: float) -> None:
+def client_main(port: int, connections: int, seconds: float, rate: float = 0.0) -> None:
     """One load process: `connections` keep-alive sockets, one request in flight each,
-    selectors-driven; prints one JSON line of what it saw."""
+    selectors-driven; prints one JSON line of what it saw. `rate` > 0: each socket asks at
+    most that many times a second (paced: the next request at its slot, not at the
+    answer), else as fast as it is answered."""
     import selectors
 
     sel = selectors.DefaultSelector()
@@ -132,8 +134,17 @@ def client_main(port: int, connections: int, seconds: float) -> None:
         state[s] = {"buf": b"", "t0": time.perf_counter()}
         s.send(REQUEST)
     end = time.perf_counter() + seconds
+    waiting: dict[socket.socket, float] = {}  # paced: the socket's next slot
     while time.perf_counter() < end:
-        for key, _ in sel.select(0.5):
+        if waiting:
+            now = time.perf_counter()
+            for s, due in list(waiting.items()):
+                if due <= now:
+                    del waiting[s]
+                    state[s]["t0"] = now
+                    s.send(REQUEST)
+        timeout = 0.5 if not waiting else max(0.0, min(waiting.values()) - time.perf_counter())
+        for key, _ in sel.select(timeout):
             s = key.fileobj  # type: ignore[assignment]
             st = state[s]
             try:
@@ -174,6 +185,11 @@ def client_main(port: int, connections: int, seconds: float) -> None:
                     if j >= 0:
                         times.add(float(body[j + 8:body.find(b",", j)]))
                 buf = buf[end_head + 4 + length:]
+                if rate > 0:
+                    slot = float(st.get("slot", now)) + 1.0 / rate  # type: ignore[arg-type]
+                    st["slot"] = slot = max(slot, now - 1.0 / rate)
+                    waiting[s] = slot
+                    break
                 st["t0"] = now
                 s.send(REQUEST)
             st["buf"] = buf
@@ -217,12 +233,13 @@ def floor_main(body_file: str, port_file: str) -> None:
     server.serve_forever()
 
 
-def load(port: int, seconds: float, pid: int | None) -> dict[str, object]:
-    """10 keep-alive clients (2 processes x 5) on /api/state for `seconds`."""
+def load(port: int, seconds: float, pid: int | None, rate: float = 0.0) -> dict[str, object]:
+    """10 keep-alive clients (2 processes x 5) on /api/state for `seconds` (`rate`: each at
+    most that many requests a second)."""
     c0 = cpu_s(pid) if pid else 0.0
     t0 = time.monotonic()
     procs = [subprocess.Popen([sys.executable, __file__, "--client", str(port), "5",
-                               str(seconds)], stdout=subprocess.PIPE, text=True)
+                               str(seconds), str(rate)], stdout=subprocess.PIPE, text=True)
              for _ in range(2)]
     outs = [json.loads(p.communicate()[0]) for p in procs]
     window = time.monotonic() - t0
@@ -310,7 +327,8 @@ def publish_cost_us(ticks: int = 2000) -> tuple[float, float]:
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--client":
-        client_main(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]))
+        client_main(int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]),
+                    float(sys.argv[5]) if len(sys.argv) > 5 else 0.0)
         return 0
     if len(sys.argv) > 1 and sys.argv[1] == "--floor":
         floor_main(sys.argv[2], sys.argv[3])
@@ -371,6 +389,12 @@ def main() -> int:
             sampler.join()
             pace["page beside the floor's load (1 client, 20 req/s)"] = beside["r"]
             pace["page again"] = load(hmi_port, args.load_seconds, with_hmi.pid)
+            # the target's pace (issue 29: 2,000 requests/s, the controller under 20 % of
+            # a core): 10 clients at 200 a second each, and the floor at the same pace
+            pace["page at 2,000 requests/s (10 x 200/s)"] = load(
+                hmi_port, args.load_seconds, with_hmi.pid, rate=200.0)
+            pace["floor at 2,000 requests/s (10 x 200/s)"] = load(
+                floor_port, args.load_seconds, floor.pid, rate=200.0)
     finally:
         for p in procs:  # the controllers first: their relay OFF needs their simulator
             if p.poll() is None:
