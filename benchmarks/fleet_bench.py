@@ -19,7 +19,11 @@
 3. The reports on the loaded store: `guidelube fleet oil --json` as a user runs it (the
    whole command), its query alone, one machine's raw events; then a year: the rollup of
    500 machines x 365 days and a year of raw events of 20 machines, with
-   the raw aggregate over all events as the peer the rollup replaces.
+   the raw aggregate over all events as the peer the rollup replaces; the year's query
+   column-wise (`oil_days`) in turns with schema 3's first way (the same packed bytes made
+   into 182,500 row tuples) and schema 2's, and the whole `fleet oil` for the year and its
+   last 30 days (--json, and the default table for the 30 days), in turns with the previous
+   code's command when `--peer-tree` gives a checkout of it.
 
 Each section carries the load average before and after it (other sessions share the
 machine), the load phase the CPU seconds of the recorders and of Mosquitto. Prints JSON;
@@ -40,8 +44,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import UTC, datetime
+from array import array
+from datetime import UTC, date, datetime, timedelta
 from decimal import Decimal
+from itertools import repeat
+from operator import gt
 from pathlib import Path
 from typing import Any
 
@@ -390,6 +397,44 @@ def _previous_by_machine_and_day(rows: list[Any]) -> list[Any]:
     return out
 
 
+# schema 3's first `oil_days` (f619bb7): the same packed bytes, cut by array and zipped into
+# 182,500 row tuples of 11 values; the peer of the columnar MachineDays
+class _DayNames(dict[int, str]):
+    def __missing__(self, day: int) -> str:
+        name = self[day] = (date(1970, 1, 1) + timedelta(days=day)).isoformat()
+        return name
+
+
+def _schema3_rows(rows: list[Any]) -> list[Any]:
+    n = 10
+    names = _DayNames()
+    out: list[Any] = []
+    for machine, packed in sorted(rows):
+        ints, floats = array("q", packed), array("d", packed)
+        if sys.byteorder == "little":
+            ints.byteswap()
+            floats.byteswap()
+        days = ints[0::n]
+        machine_days = zip(repeat(machine, len(days)), map(names.__getitem__, days),
+                           ints[1::n], ints[2::n], ints[3::n], ints[4::n], ints[5::n],
+                           floats[6::n], floats[7::n], floats[8::n], ints[9::n], strict=True)
+        if any(map(gt, days, days[1:])):
+            out += sorted(machine_days)
+        else:
+            out += machine_days
+    return out
+
+
+def command_s(cmd: list[str], n: int, env: dict[str, str] | None = None) -> float:
+    """The median wall time of a command run n times, its output read and dropped."""
+    walls = []
+    for _ in range(n):
+        t = time.perf_counter()
+        subprocess.run(cmd, capture_output=True, check=True, env=env)
+        walls.append(time.perf_counter() - t)
+    return statistics.median(walls)
+
+
 def bench_reports(url: str, days: int) -> dict[str, float]:
     store = PostgresStore(url)
     out: dict[str, float] = {}
@@ -465,8 +510,15 @@ def bench_month(pg: PgCluster) -> dict[str, float]:
     return out
 
 
-def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, Any]:
-    """A year: the rollup of 500 machines (182,500 rows) and raw events of a few machines."""
+def bench_year(pg: PgCluster, raw_machines: int,
+               peer_tree: Path | None = None) -> dict[str, Any]:
+    """A year: the rollup of 500 machines (182,500 rows) and raw events of a few machines;
+    `peer_tree` a checkout of the previous code (its tools/ and firmware_py/), whose `fleet
+    oil` is timed in turns with this tree's."""
+    peer_env = None
+    if peer_tree is not None:
+        peer_env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            str(peer_tree / d) for d in ("tools", "firmware_py"))}
     db = pg.create_database()
     url = pg.url(db)
     PostgresStore(url).close()
@@ -514,25 +566,35 @@ def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, Any]:
             return _previous_by_machine_and_day(store.conn.execute(
                 PREVIOUS_OIL_ROLLUP, first, binary=True, prepare=False).fetchall())
 
-        assert store.oil_days(since) == previous()  # the same numbers, the same order
+        def packed_rows() -> list[Any]:
+            return _schema3_rows(store.conn.execute(
+                PG_OIL_ROLLUP.format(machine=""), first, binary=True,
+                prepare=False).fetchall())
+
+        # the same numbers, the same order, three ways
+        columnar = [row for days in store.oil_days(since) for row in days.rows()]
+        assert columnar == packed_rows() == previous()
+        del columnar
 
         backend = store.conn.execute("SELECT pg_backend_pid()").fetchone()[0]
+        ways = {"columnar": lambda: store.oil_days(since), "rows": packed_rows,
+                "previous": previous}
 
         def interleaved(n: int, name: str) -> None:
-            # the store's query and the previous one in turns, so that both see the same load;
-            # with the CPU each used, this process's and its server backend's (/proc), which
-            # the other sessions' load bends less than the wall time
-            walls: dict[str, list[float]] = {"rollup": [], "previous": []}
-            cpus = {"rollup": [0.0, 0.0], "previous": [0.0, 0.0]}
+            # the ways in turns, so that all see the same load; with the CPU each used, this
+            # process's and its server backend's (/proc), which the other sessions' load
+            # bends less than the wall time
+            walls: dict[str, list[float]] = {way: [] for way in ways}
+            cpus = {way: [0.0, 0.0] for way in ways}
             for _ in range(n):
-                for way, fn in (("rollup", lambda: store.oil_days(since)),
-                                ("previous", previous)):
+                for way, fn in ways.items():
                     client, server = time.process_time(), cpu_s(backend)
                     walls[way].append(median_ms(fn, 1))
                     cpus[way][0] += time.process_time() - client
                     cpus[way][1] += cpu_s(backend) - server
             for way in walls:
                 out[f"year_all_{way}{name}_ms"] = statistics.median(walls[way])
+                out[f"year_all_{way}{name}_min_ms"] = min(walls[way])
                 out[f"year_all_{way}{name}_client_cpu_ms"] = cpus[way][0] / n * 1000
                 out[f"year_all_{way}{name}_server_cpu_ms"] = cpus[way][1] / n * 1000
             out[f"load{name}"] = load_now()
@@ -545,6 +607,22 @@ def bench_year(pg: PgCluster, raw_machines: int) -> dict[str, Any]:
         c.execute("ALTER TABLE guidelube_oil_daily RESET (autovacuum_enabled)")
         c.execute("VACUUM ANALYZE guidelube_oil_daily")
         interleaved(11, "")
+        # the whole command as a user runs it, for the year and for its last 30 days
+        # (15,000 rows), and where --peer-tree gives one, the previous code's command in
+        # turns with it
+        for key, since_arg, extra in (("year_json", "2026-01-01", ["--json"]),
+                                      ("month_json", "2026-12-02", ["--json"]),
+                                      ("month_text", "2026-12-02", [])):
+            cmd = [*CLI, "fleet", "oil", "--db", url, "--since", since_arg, *extra]
+            runs: dict[str, list[float]] = {"": [], "_peer": []}
+            for _ in range(5):
+                runs[""].append(command_s(cmd, 1))
+                if peer_env is not None:
+                    runs["_peer"].append(command_s(cmd, 1, peer_env))
+            for suffix, walls in runs.items():
+                if walls:
+                    out[f"command_{key}{suffix}_s"] = statistics.median(walls)
+        out["load_commands"] = load_now()
         out["year_one_rollup_ms"] = median_ms(lambda: store.oil_days(since, "m007"), 21)
         plan = c.execute("EXPLAIN (ANALYZE, FORMAT JSON) " + PG_OIL_ROLLUP.format(machine=""),
                          first).fetchone()[0][0]
@@ -574,12 +652,16 @@ def main() -> int:
     p.add_argument("--only-load", action="store_true", help="the broker load and its check only")
     p.add_argument("--no-load", action="store_true", help="ingest, month and year only")
     p.add_argument("--only-year", action="store_true", help="the year's queries only")
+    p.add_argument("--peer-tree", type=Path,
+                   help="a checkout of the previous code (e.g. `git archive COMMIT tools"
+                   " firmware_py | tar -x -C DIR`): its `fleet oil` timed beside this one's")
     a = p.parse_args()
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, PgCluster(durable=True) as pg:
         if a.only_year:
             before = load_now()
-            res["year"] = {**bench_year(pg, a.year_raw_machines), "load": [before, load_now()]}
+            res["year"] = {**bench_year(pg, a.year_raw_machines, a.peer_tree),
+                           "load": [before, load_now()]}
             print(json.dumps(res, indent=1))
             return 0
         if not a.only_load:
@@ -590,7 +672,8 @@ def main() -> int:
             res["month"] = {**bench_month(pg), "load": [before, load_now()]}
             print(json.dumps(res["month"]), flush=True)
             before = load_now()
-            res["year"] = {**bench_year(pg, a.year_raw_machines), "load": [before, load_now()]}
+            res["year"] = {**bench_year(pg, a.year_raw_machines, a.peer_tree),
+                           "load": [before, load_now()]}
             print(json.dumps(res["year"]), flush=True)
         if a.no_load:
             print(json.dumps(res, indent=1))

@@ -284,21 +284,56 @@ def test_migrate_gives_a_version_2_rollup_its_packed_rows_and_oil_answers_as_sql
 
 def test_packed_rollup_rows_out_of_day_order_are_unpacked_in_day_order() -> None:
     """The server aggregates a machine's packed days in the order of a sorted subquery,
-    which PostgreSQL does not promise; days that come otherwise are sorted on unpacking."""
+    which PostgreSQL does not promise; days that come otherwise are sorted on unpacking,
+    every column with them."""
     import struct
 
-    from guidelube_tools.fleet.store import _unpack_oil_days
+    from guidelube_tools.fleet.machine_days import MachineDays
 
     def day(n: int, cycles: int) -> bytes:  # days since 1970-01-01, as PG_OIL_PACK sends it
-        return struct.pack(">6q3dq", n, cycles, cycles, 0, 0, 0, 1.5 * cycles, 2.25, 60.0, 0)
+        return struct.pack(">6q3dq", n, cycles, cycles, 0, 0, 0, 1.5 * cycles, 2.25, 60.0,
+                           cycles % 2)
 
     dec1 = 20788  # 2026-12-01
-    rows = [("m2", day(dec1 + 1, 4) + day(dec1, 3)), ("m1", day(dec1 - 40, 1) + day(dec1, 2))]
-    assert [(m, d, c, oil) for m, d, c, *_x, oil, _b, _r, _n in _unpack_oil_days(rows)] == [
-        ("m1", "2026-10-22", 1, 1.5), ("m1", "2026-12-01", 2, 3.0),
-        ("m2", "2026-12-01", 3, 4.5), ("m2", "2026-12-02", 4, 6.0)]
-    with pytest.raises(ValueError):  # a row cut short is an error, not a shifted report
-        _unpack_oil_days([("m1", day(dec1, 2)[:-8])])
+    m2 = MachineDays.from_packed("m2", day(dec1 + 1, 4) + day(dec1, 3))
+    m1 = MachineDays.from_packed("m1", day(dec1 - 40, 1) + day(dec1, 2))
+    assert [(m, d, c, oil, no_base) for days in (m1, m2)
+            for m, d, c, *_x, oil, _b, _r, no_base in days.rows()] == [
+        ("m1", "2026-10-22", 1, 1.5, 1), ("m1", "2026-12-01", 2, 3.0, 0),
+        ("m2", "2026-12-01", 3, 4.5, 1), ("m2", "2026-12-02", 4, 6.0, 0)]
+    assert (list(m2.days), list(m2.smart)) == ([dec1, dec1 + 1], [3, 4])
+    # a row cut short is an error, not a shifted report
+    with pytest.raises(ValueError, match="m1: 72 bytes of packed days is not a whole"):
+        MachineDays.from_packed("m1", day(dec1, 2)[:-8])
+
+
+def test_both_stores_answer_the_same_machine_days_column_wise(
+    pg_url: str, tmp_path: Path
+) -> None:
+    """oil_days of PostgreSQL (packed bytes cut by array) and of SQLite (rows grouped by
+    machine) give equal MachineDays: a partial first day from the events, whole days from
+    the rollup, the modes, a cycle without a baseline."""
+    events = [lube("m2", 1, DAY1, 10.0), lube("m2", 2, DAY1 + 3600, 11.5, "ordinary"),
+              lube("m2", 3, DAY1 + DAY, 12.25, "shadow", (300.0, 29.5)),
+              lube("m1", 1, DAY1 + 2 * DAY, 13.0, "odd"), lube("m1", 2, DAY1 + 40 * DAY, 9.0)]
+    stores = [PostgresStore(pg_url), open_store(str(tmp_path / "laptop.db"))]
+    for store in stores:
+        store.write(batch_of(events))
+    since = DAY1 + 1800  # after m2-1, the same day
+    pg, sqlite = (store.oil_days(since) for store in stores)
+    one = [store.oil_days(since, "m2") for store in stores]
+    for store in stores:
+        store.close()
+    # equal exactly: both divide the same integer microlitres by 1000 (the output of `fleet
+    # oil` is byte for byte the same from either store, which the migration test checks)
+    assert pg == sqlite
+    assert one[0] == one[1] == [pg[1]]
+    assert [d.machine for d in pg] == ["m1", "m2"]
+    assert pg[1].day_names() == ["2026-12-01", "2026-12-02"]
+    assert (list(pg[1].cycles), list(pg[1].ordinary), list(pg[1].shadow)) == (
+        [1, 1], [1, 0], [0, 1])
+    assert (list(pg[0].other), list(pg[0].no_baseline)) == ([1, 0], [1, 1])
+    assert pg[1].baseline_ml[1] == pytest.approx(29.5)
 
 
 def test_oil_reads_whole_days_from_the_rollup_and_a_partial_first_day_from_the_events(

@@ -66,32 +66,38 @@ def oil_report(
     kinds = {(True, False): "machine time", (False, True): "per cycle",
              (True, True): "machine time + per cycle", (False, False): ""}
     rows = []
-    # plain statements and five round() calls a row (were a comprehension and seven): 15,000
-    # rows for 30 days of 500 machines
-    for (m, day, cycles, smart, ordinary, shadow, other, oil, base, run_s,
-         no_base) in store.oil_days(since, machine):
-        oil = round(oil, 3)
-        exact = base + no_base * baseline_per_cycle
-        baseline = round(exact, 3)
-        saved = baseline - oil
-        modes: dict[str, int] = {}
-        if ordinary:
-            modes["ordinary"] = ordinary
-        if other:
-            modes["other"] = other
-        if shadow:
-            modes["shadow"] = shadow
-        if smart:
-            modes["smart"] = smart
-        rows.append({
-            "machine": m, "day": day, "cycles": cycles, "oil_ml": oil,
-            "baseline_ml": baseline, "machine_h": round(run_s / 3600.0, 3),
-            "modes": modes, "baseline": kinds[(cycles > no_base, bool(no_base))],
-            "saved_ml": round(saved, 3),
-            "saved_pct": round(100.0 * saved / exact, 1) if exact else 0.0,
-            "shadow_cycles": 0, "shadow_pumped_ml": 0.0, "shadow_smart_ml": 0.0,
-            "shadow_saving_ml": None, "shadow_saving_pct": None,
-        })
+    # the store answers column-wise (one MachineDays a machine); the rows are made here
+    # because every output of `fleet oil` (its table, --json, --plot) is per machine per
+    # day. Plain statements and five round() calls a row (were a comprehension and seven):
+    # 15,000 rows for 30 days of 500 machines
+    for days in store.oil_days(since, machine):
+        m = days.machine
+        for (day, cycles, smart, ordinary, shadow, other, oil, base, run_s,
+             no_base) in zip(days.day_names(), days.cycles, days.smart, days.ordinary,
+                             days.shadow, days.other, days.oil_ml, days.baseline_ml,
+                             days.run_s, days.no_baseline, strict=True):
+            oil = round(oil, 3)
+            exact = base + no_base * baseline_per_cycle
+            baseline = round(exact, 3)
+            saved = baseline - oil
+            modes: dict[str, int] = {}
+            if ordinary:
+                modes["ordinary"] = ordinary
+            if other:
+                modes["other"] = other
+            if shadow:
+                modes["shadow"] = shadow
+            if smart:
+                modes["smart"] = smart
+            rows.append({
+                "machine": m, "day": day, "cycles": cycles, "oil_ml": oil,
+                "baseline_ml": baseline, "machine_h": round(run_s / 3600.0, 3),
+                "modes": modes, "baseline": kinds[(cycles > no_base, bool(no_base))],
+                "saved_ml": round(saved, 3),
+                "saved_pct": round(100.0 * saved / exact, 1) if exact else 0.0,
+                "shadow_cycles": 0, "shadow_pumped_ml": 0.0, "shadow_smart_ml": 0.0,
+                "shadow_saving_ml": None, "shadow_saving_pct": None,
+            })
     _add_shadow(store, since, machine, rows)
     return rows
 

@@ -24,16 +24,14 @@ from __future__ import annotations
 import json
 import math
 import sqlite3
-import sys
-from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, date, datetime, timedelta
-from itertools import repeat
-from operator import gt
+from datetime import UTC, date, datetime
 from typing import Any
 
 from guidelube.errors import GuidelubeError, InputError
+
+from guidelube_tools.fleet.machine_days import MachineDays
 
 # PostgreSQL's schema: 3 added the rollup's packed row (`oil_packed`) and its covering key;
 # SQLite's file stays at 2 (it has no packed row: a laptop's store is small)
@@ -150,11 +148,9 @@ def _next_month(d: date) -> date:
     return date(d.year + (d.month == 12), d.month % 12 + 1, 1)
 
 
-# -- the rows the reports get ----------------------------------------------------------------
-# oil_days: (machine, day 'YYYY-MM-DD', cycles, cycles smart, ordinary, shadow, other, oil_ml,
-# baseline_ml (of the cycles that carry one), run_s (of those), cycles without a baseline),
-# ordered by machine and day
-OilDay = tuple[str, str, int, int, int, int, int, float, float, float, int]
+# -- what the reports get -------------------------------------------------------------------
+# oil_days: one MachineDays a machine (machine_days.py), ordered by machine, its days
+# ascending: the days and the rollup's figures column-wise
 
 
 def _day_start(t: float) -> float:
@@ -190,7 +186,6 @@ PG_OIL_PACK = (
     " || float8send(oil_ul::float8 / 1000) || float8send(baseline_ul::float8 / 1000)"
     " || float8send(run_ms::float8 / 1000) || int8send(cycles_no_baseline)"
 )
-OIL_PACK_FIELDS = 10
 
 PG_SCHEMA = [
     "CREATE TABLE IF NOT EXISTS guidelube_schema (version integer NOT NULL,"
@@ -317,7 +312,7 @@ PG_WRITE_STATE_LAST = (
 # events, packed alike and put before the machine's whole days
 # The days are aggregated in the order the sorted subquery gives them (the key's index-only
 # scan): an ORDER BY inside string_agg made PostgreSQL 15 sort every machine's days again
-# (+40 % of the server's time); the order is checked when the rows are unpacked
+# (+40 % of the server's time); the order is checked when the days are unpacked
 PG_OIL_ROLLUP = (
     "SELECT machine, string_agg(oil_packed, '') FROM (SELECT machine, oil_packed"
     " FROM guidelube_oil_daily WHERE day >= %(first_full_day)s{machine}"
@@ -338,42 +333,6 @@ PG_OIL_WITH_PARTIAL = (
 def _pg_error_text(exc: Exception) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
-
-
-_EPOCH = date(1970, 1, 1)
-
-
-class _DayNames(dict[int, str]):
-    """Days since 1970-01-01 -> 'YYYY-MM-DD', each name made once (a year of the fleet names
-    365 days 182,500 times)."""
-
-    def __missing__(self, day: int) -> str:
-        name = self[day] = (_EPOCH + timedelta(days=day)).isoformat()
-        return name
-
-
-def _unpack_oil_days(rows: Sequence[tuple[Any, ...]]) -> list[OilDay]:
-    """(machine, its days packed by PG_OIL_PACK) -> the OilDay rows, ordered by machine and
-    day. The fields are cut out of the bytes by `array` (C loops) and zipped into the rows,
-    rather than each of the year's 2 M values being made by psycopg's loaders
-    (benchmarks/RESULTS-fleet.md, section 3)."""
-    n = OIL_PACK_FIELDS
-    names = _DayNames()
-    out: list[OilDay] = []
-    for machine, packed in sorted(rows):  # by machine as Python orders text, not a collation
-        ints, floats = array("q", packed), array("d", packed)
-        if sys.byteorder == "little":  # sent big-endian (network order)
-            ints.byteswap()
-            floats.byteswap()
-        days = ints[0::n]
-        machine_days = zip(repeat(machine, len(days)), map(names.__getitem__, days),
-                           ints[1::n], ints[2::n], ints[3::n], ints[4::n], ints[5::n],
-                           floats[6::n], floats[7::n], floats[8::n], ints[9::n], strict=True)
-        if any(map(gt, days, days[1:])):  # the aggregate did not keep the subquery's order
-            out += sorted(machine_days)
-        else:
-            out += machine_days
-    return out
 
 
 class PostgresStore(Store):
@@ -665,7 +624,7 @@ class PostgresStore(Store):
         return Written(new, len(batch.events) - len(new), tele_n, state_n)
 
     # -- reading ----------------------------------------------------------------------------
-    def oil_days(self, since: float, machine: str | None = None) -> list[OilDay]:
+    def oil_days(self, since: float, machine: str | None = None) -> list[MachineDays]:
         first_full = _day_start(since)
         if first_full < since:
             first_full += 86400.0
@@ -679,8 +638,10 @@ class PostgresStore(Store):
         # never prepared (psycopg prepares a query run 5 times on a connection): the plan
         # for "day >= $1" PostgreSQL then keeps guesses a third of the rows, and sorted a
         # year read through the day index (260 ms) instead of the key's index-only scan
-        return _unpack_oil_days(self.conn.execute(
-            sql.format(machine=only), params, binary=True, prepare=False).fetchall())
+        rows = self.conn.execute(
+            sql.format(machine=only), params, binary=True, prepare=False).fetchall()
+        # by machine as Python orders text, not a collation (SQLite's binary order)
+        return [MachineDays.from_packed(m, packed) for m, packed in sorted(rows)]
 
     def last_states(self, site: str | None = None) -> list[dict[str, Any]]:
         rows = self.conn.execute(
@@ -967,7 +928,7 @@ class SqliteStore(Store):
             raise
         return Written(new, len(batch.events) - len(new), tele_n, state_n)
 
-    def oil_days(self, since: float, machine: str | None = None) -> list[OilDay]:
+    def oil_days(self, since: float, machine: str | None = None) -> list[MachineDays]:
         first_full = _day_start(since)
         if first_full < since:
             first_full += 86400.0
@@ -980,12 +941,14 @@ class SqliteStore(Store):
             parts += (" UNION ALL SELECT " + SQLITE_ROLLUP_AGG + " FROM guidelube_events"
                       " WHERE kind = 'lube' AND time >= :since AND time < :first_full"
                       " AND (:machine IS NULL OR machine = :machine) GROUP BY 1, 2")
-        rows = self.conn.execute(
-            "SELECT machine, day, cycles, cycles_smart, cycles_ordinary, cycles_shadow,"
-            " cycles_other, oil_ul / 1000.0, baseline_ul / 1000.0, run_ms / 1000.0,"
-            f" cycles_no_baseline FROM ({parts}) ORDER BY machine, day", params,
-        ).fetchall()
-        return [tuple(r) for r in rows]
+        # the day as days since 1970-01-01, as PostgreSQL packs it (julianday of a date is
+        # its midnight, x.5)
+        return MachineDays.from_rows(self.conn.execute(
+            "SELECT machine, CAST(julianday(day) - 2440587.5 AS INTEGER), cycles,"
+            " cycles_smart, cycles_ordinary, cycles_shadow, cycles_other, oil_ul / 1000.0,"
+            " baseline_ul / 1000.0, run_ms / 1000.0, cycles_no_baseline"
+            f" FROM ({parts}) ORDER BY machine, day", params,
+        ))
 
     def last_states(self, site: str | None = None) -> list[dict[str, Any]]:
         rows = self.conn.execute(
