@@ -336,6 +336,41 @@ def test_both_stores_answer_the_same_machine_days_column_wise(
     assert pg[1].baseline_ml[1] == pytest.approx(29.5)
 
 
+def test_the_stores_hand_the_shadow_figures_only_shadow_events_and_agree_on_them(
+    pg_url: str, tmp_path: Path, capsys: Any
+) -> None:
+    """`fleet oil` asks the store for the shadow lube events of its shadow days only (it
+    read every lube event since the first shadow day and skipped the others); both stores
+    choose the same events, and the report's shadow figures are the same from either."""
+    events = []
+    for d in range(3):
+        for i in range(4):
+            e = lube("m1", d * 10 + i, DAY1 + d * DAY + i * 600.0, 54.0,
+                     "smart" if i % 2 else "ordinary")
+            if not i % 2 and d != 1:  # days 0 and 2: shadow cycles, smart would pump less
+                e.update(run_mode="shadow", shadow={"level": 1, "oil_ml": 20.0 + i + d})
+            events.append(e)
+    stores = [PostgresStore(pg_url), open_store(str(tmp_path / "laptop.db"))]
+    for store in stores:
+        store.write(batch_of(events))
+    chosen = [[(r[2], r[4], r[6]) for r in store.events(DAY1, None, None, "lube", "shadow")]
+              for store in stores]
+    every = [len(list(store.events(DAY1, None, None, "lube"))) for store in stores]
+    for store in stores:
+        store.close()
+    assert chosen[0] == chosen[1] == [("m1", 0, "shadow"), ("m1", 2, "shadow"),
+                                      ("m1", 20, "shadow"), ("m1", 22, "shadow")]
+    assert every == [12, 12]
+    out = []
+    for db in (pg_url, str(tmp_path / "laptop.db")):
+        assert main(["fleet", "oil", "--db", db, "--since", "2026-12-01", "--json"]) == 0
+        out.append(capsys.readouterr().out)
+    assert out[0] == out[1]
+    rows = json.loads(out[0])
+    assert [(r["shadow_cycles"], r["shadow_pumped_ml"], r["shadow_smart_ml"]) for r in rows] == [
+        (2, 108.0, 42.0), (0, 0.0, 0.0), (2, 108.0, 46.0)]
+
+
 def test_oil_reads_whole_days_from_the_rollup_and_a_partial_first_day_from_the_events(
     pg_url: str, capsys: Any
 ) -> None:

@@ -109,12 +109,12 @@ def _add_shadow(store: PostgresStore | SqliteStore, since: float, machine: str |
     wanted = {(r["machine"], r["day"]): r for r in rows if r["modes"].get("shadow")}
     if not wanted:
         return
-    first = min(datetime.fromisoformat(d).replace(tzinfo=UTC).timestamp()
-                for _, d in wanted)
-    for t, _site, m, _kind, _seq, _eid, mode, _lvl, oil, *_rest, payload in store.events(
-            max(since, first), None, machine, "lube"):
-        if mode != "shadow":
-            continue
+    starts = [datetime.fromisoformat(d).replace(tzinfo=UTC).timestamp() for _, d in wanted]
+    # only the shadow events of those days, chosen by the store: a year with a shadow day
+    # in its first week streamed every lube event of the fleet since then into this loop
+    # (benchmarks/RESULTS-fleet.md, section 3)
+    for t, _site, m, _kind, _seq, _eid, _mode, _lvl, oil, *_rest, payload in store.events(
+            max(since, min(starts)), max(starts) + 86400.0, machine, "lube", "shadow"):
         r = wanted.get((m, datetime.fromtimestamp(float(t), UTC).date().isoformat()))
         would = _payload(payload).get("shadow")
         smart = would.get("oil_ml") if isinstance(would, dict) else None

@@ -651,18 +651,20 @@ class PostgresStore(Store):
         return [dict(r[0]) for r in rows]
 
     def events(self, since: float, until: float | None, machine: str | None,
-               kind: str | None) -> Iterator[tuple[Any, ...]]:
-        """Events in time order for the CSV export, streamed from a server-side cursor."""
+               kind: str | None, mode: str | None = None) -> Iterator[tuple[Any, ...]]:
+        """Events in time order for the CSV export and the shadow figures of `fleet oil`,
+        streamed from a server-side cursor."""
         with self.conn.transaction(), self.conn.cursor(name="guidelube_export") as cur:
             cur.execute(
                 "SELECT extract(epoch FROM time)::float8, site, machine, kind, seq, event_id,"
                 " mode, level, oil_ml, baseline_ml, run_s, payload::text FROM guidelube_events"
                 " WHERE time >= %s AND (%s::timestamptz IS NULL OR time < %s)"
                 " AND (%s::text IS NULL OR machine = %s) AND (%s::text IS NULL OR kind = %s)"
+                " AND (%s::text IS NULL OR mode = %s)"
                 " ORDER BY time, machine, seq",
                 (datetime.fromtimestamp(since, UTC),
                  *[datetime.fromtimestamp(until, UTC) if until is not None else None] * 2,
-                 machine, machine, kind, kind),
+                 machine, machine, kind, kind, mode, mode),
             )
             yield from cur
 
@@ -957,13 +959,14 @@ class SqliteStore(Store):
         return [json.loads(r[0]) for r in rows]
 
     def events(self, since: float, until: float | None, machine: str | None,
-               kind: str | None) -> Iterator[tuple[Any, ...]]:
+               kind: str | None, mode: str | None = None) -> Iterator[tuple[Any, ...]]:
         yield from self.conn.execute(
             "SELECT time, site, machine, kind, seq, event_id, mode, level, oil_ml, baseline_ml,"
             " run_s, payload FROM guidelube_events WHERE time >= ? AND (? IS NULL OR time < ?)"
             " AND (? IS NULL OR machine = ?) AND (? IS NULL OR kind = ?)"
+            " AND (? IS NULL OR mode = ?)"
             " ORDER BY time, machine, seq",
-            (since, until, until, machine, machine, kind, kind))
+            (since, until, until, machine, machine, kind, kind, mode, mode))
 
     def counts(self) -> dict[str, int]:
         return {t: int(self.conn.execute(f"SELECT count(*) FROM {t}").fetchone()[0])
