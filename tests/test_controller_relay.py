@@ -354,3 +354,40 @@ def test_an_off_unanswered_leaves_a_relay_read_back_off_off_but_one_read_on_is_p
     assert not g.force_off("shutdown")
     assert g.is_on is possibly_on
     assert (g.status.off_unconfirmed_s is not None) is possibly_on
+
+
+@pytest.mark.parametrize("bound", [5.0, None])
+def test_a_stall_after_the_last_read_of_on_counts_at_most_the_module_watchdog(bound):
+    # the box stopped (SIGSTOP) 3 s into a phase and ran again 40 s later: the module's
+    # watchdog, unfed, dropped the relay 5 s after the last poll; the OFF written after the
+    # stall reads back. Recorded: up to the last read of ON plus the watchdog timeout, not
+    # the 43 s the box was away (unbounded, the guard's figure is the stall's)
+    coil, clock = Coil(), SimulatedClock()
+    guard = RelayGuard(coil.write, clock, max_on_s=60, min_off_s=0, watchdog_period_s=60,
+                       max_unseen_s=bound)
+    guard.start()
+    try:
+        assert guard.request(True)
+        t0 = clock.monotonic()
+        clock.advance(3.0)
+        guard.observed(True, clock.monotonic())  # the last poll before the stall
+        clock.advance(40.0)
+        assert guard.delivered_s() <= (3.0 + bound if bound else 43.0) + 1e-9
+        assert not guard.request(False)  # the OFF read back
+        got = guard.delivered_s()
+        if bound is None:
+            assert got >= 43.0 - 1e-9 and clock.monotonic() - t0 >= 43.0
+        else:
+            assert 3.0 <= got <= 3.0 + bound + 1e-9
+        # an ordinary phase, read at every poll, is counted to its OFF in full
+        clock.advance(10.0)
+        before = guard.delivered_s()
+        assert guard.request(True)
+        for _ in range(4):
+            clock.advance(2.5)
+            guard.observed(True, clock.monotonic())
+        clock.advance(2.5)
+        assert not guard.request(False)  # the OFF read back
+        assert abs(guard.delivered_s() - before - 12.5) < 1e-6
+    finally:
+        guard.close()

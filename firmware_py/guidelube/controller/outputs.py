@@ -42,10 +42,11 @@ class PumpDriver:
     alarms of the relay itself (`relay_unconfirmed`, `pump_relay_dropped`)."""
 
     def __init__(self, io: MachineIO, signal: str, clock: Clock, *, max_on_s: float,
-                 min_off_s: float) -> None:
+                 min_off_s: float, max_unseen_s: float | None = None) -> None:
         self.io = io
         self.signal = signal
-        self.relay = RelayGuard(self.write, clock, max_on_s=max_on_s, min_off_s=min_off_s)
+        self.relay = RelayGuard(self.write, clock, max_on_s=max_on_s, min_off_s=min_off_s,
+                                max_unseen_s=max_unseen_s)
 
     def write(self, on: bool) -> bool:
         """The guard's writer: True when the module reads back what was written."""

@@ -24,7 +24,8 @@ What the guard counts, whatever the bus does (docs/controller.md, "The pump rela
   the period at the last read of ON (an OFF write's read-back of ON included), not at the
   read-back of OFF: the module dropped it between (less oil recorded, never more).
   A refused ON (min_off_s, an OFF not read back, a trip) adds nothing; a stall of the loop
-  with the relay ON adds all of it. The loop records a phase's ON time and oil from the
+  with the relay ON adds at most `max_unseen_s` (the pump module's watchdog timeout) past
+  the last read of ON: the stalled box fed no watchdog, so the module dropped the relay. The loop records a phase's ON time and oil from the
   difference of two readings, never from the plan.
 """
 
@@ -68,6 +69,7 @@ class RelayGuard:
         max_on_s: float,
         min_off_s: float,
         watchdog_period_s: float = 0.05,
+        max_unseen_s: float | None = None,
     ) -> None:
         if max_on_s <= 0:
             raise ValueError(f"max_on_s = {max_on_s}: must be > 0")
@@ -102,6 +104,10 @@ class RelayGuard:
         # was ON throughout)
         self._unread_since: float | None = None
         self._unread_from: float | None = None
+        # the longest time after the last read of ON that counts as ON with no read between
+        # (the pump module's watchdog timeout): a box that stalled (SIGSTOP, swapping) fed
+        # no watchdog, so the module dropped the relay that long after it (None: no bound)
+        self._max_unseen_s = max_unseen_s
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> bool:
@@ -182,6 +188,16 @@ class RelayGuard:
         self._unread_since = self._unread_from = None
         if self._confirmed and self._on_confirmed_at is None:
             self._on_confirmed_at = self._seen_on_at = now
+        elif self._confirmed and self._seen_on_at is not None:
+            self._seen_on_at = max(self._seen_on_at, now)  # its read-back read it ON
+
+    def _credited_end(self, now: float) -> float:
+        """Where the open period counts to at `now` with no read of the relay since the
+        last read of ON: now, or at most `max_unseen_s` past that read (a stalled box: the
+        module's watchdog dropped the relay then; less oil recorded, never more)."""
+        if self._max_unseen_s is None or self._seen_on_at is None:
+            return now
+        return min(now, self._seen_on_at + self._max_unseen_s)
 
     def _close_period(self, end: float) -> None:
         start = self._on_confirmed_at
@@ -195,7 +211,8 @@ class RelayGuard:
         with self._lock:
             open_s = 0.0
             if self._on_confirmed_at is not None:
-                open_s = max(0.0, self._clock.monotonic() - self._on_confirmed_at)
+                open_s = max(0.0, self._credited_end(self._clock.monotonic())
+                             - self._on_confirmed_at)
             return self._delivered_s + open_s
 
     def observed(self, on: bool | None, at: float) -> None:
@@ -252,7 +269,7 @@ class RelayGuard:
                 # (the module's watchdog, the weld letting go), not at this read-back
                 pending = self._off_pending_since is not None
                 self._close_period(self._seen_on_at if pending and self._seen_on_at is not None
-                                   else now)
+                                   else self._credited_end(now))
                 if self._on or self._off_since is None:
                     self._off_since = now
                 if self._off_pending_since is not None:
