@@ -597,7 +597,8 @@ def bench_year(pg: PgCluster, raw_machines: int,
                 out[f"year_all_{way}{name}_min_ms"] = min(walls[way])
                 out[f"year_all_{way}{name}_client_cpu_ms"] = cpus[way][0] / n * 1000
                 out[f"year_all_{way}{name}_server_cpu_ms"] = cpus[way][1] / n * 1000
-            out[f"load{name}"] = load_now()
+            # (not "load": the run's own start and end are kept under that key)
+            out[f"load{name or '_vacuumed'}"] = load_now()
 
         # as written, before any vacuum: no visibility map, so no index-only scan (the
         # planner reads the heap and sorts)
