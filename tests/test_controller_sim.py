@@ -344,3 +344,36 @@ def test_a_relay_whose_off_reads_back_on_is_not_switched_on_again_until_acknowle
     r.run_for(5)
     assert "relay_stuck" not in r.store.active_codes()
     assert r.sim.state()["pump_starts"] == 2
+
+
+@pytest.mark.parametrize("restart", [False, True])
+def test_a_low_level_fault_and_its_refill_leave_the_stuck_relay_latched(sim_rig, restart):
+    """A welded relay latched `relay_stuck`; a low level (action stop) came and went while
+    it was latched, with a restart in it or not. Its release released the latch too (the
+    cycle held one fault cause: the last): the pump started again three times. Each rule
+    now releases only its own fault."""
+    r = sim_rig(default_schedule(job_s=3600.0), mode="ordinary", faults=["relay-welded:3"],
+                controller={"poll_period_s": 1.0},
+                control={"ordinary_on_s": 10.0, "ordinary_off_s": 30.0},
+                pump={"low_level_action": "stop"})
+    r.run_for(14)  # the phase's OFF at 12 s read back ON: latched
+    assert "relay_stuck" in r.store.active_codes()
+    r.sim.clear("relay-welded")  # the weld lets go; the latch stays until alarm-ack
+    r.sim.inject("low-level")
+    r.run_for(20)
+    if restart:
+        r.ctl.close()
+        r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
+        r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
+                           mode="ordinary")
+        r.ctl.start()
+        r.run_for(10)
+    r.sim.clear("low-level")
+    r.run_for(120)  # the low level is over; two cycles would have been due
+    assert r.sim.state()["pump_starts"] == 1
+    assert "relay_stuck" in r.store.active_codes()
+    assert r.ctl.cycle.state.phase.value == "fault"
+    assert r.ctl.handle_command("alarm-ack", {})["ok"]  # the relay reads OFF: released
+    r.run_for(5)
+    assert "relay_stuck" not in r.store.active_codes()
+    assert r.sim.state()["pump_starts"] == 2

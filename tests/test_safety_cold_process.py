@@ -282,3 +282,49 @@ def test_run_stopped_with_the_pump_module_unreachable_exits_by_what_the_relay_la
     assert rc == rc_wanted, err[-2000:]
     assert "Traceback" not in err
     assert ("OFF not read back: exit 1" in err) == (rc_wanted == 1), err[-2000:]
+
+
+def test_a_kill_while_a_welded_relays_off_is_pending_records_its_stored_on_time(
+        tmp_path, origin):
+    """SIGKILL while a welded relay's OFF did not read back (the phase over, its record
+    waiting for the OFF), then a restart: the record was closed with no oil and no
+    event/lube (a cold attack: 20-28 s ON recorded as 0). The killed process stores the
+    phase's confirmed ON time while it waits, and the restart records that, with its
+    event/lube."""
+    from safety_process_support import db_rows
+
+    db = tmp_path / "state.db"
+    sim = Sim(origin, "--fault", "relay-welded:3", speed=SLOW)
+    run = None
+    try:
+        cfg = write_config(tmp_path, sim.port, controller={"poll_period_s": 1.0,
+                                                           "mode": "ordinary"},
+                           control={"ordinary_on_s": 10.0, "ordinary_off_s": 300.0},
+                           io={"devices": {"pump": {"watchdog_timeout_s": 10.0}}})
+        run = Run(cfg, origin, speed=SLOW)
+        wait_for(sim, lambda s: s["values"]["pump_relay"], machine_s=300.0, run=run)
+        wait_machine(sim, 14.0)  # the OFF at 10 s read back ON: pending
+        assert db_rows(db, "SELECT status FROM cycles") == [("pumping",)]
+        run.proc.kill()
+        run.proc.communicate(timeout=30)
+        killed = sim.state()
+        run = Run(cfg, origin, speed=SLOW)
+        wait_machine(sim, 20.0)
+        rc, err = run.stop()
+        run = None
+    finally:
+        if run is not None:
+            run.stop()
+        sim.stop()
+    rows = db_rows(db, "SELECT cycle_no, status, on_s, oil_ml FROM cycles ORDER BY cycle_no")
+    assert rows[0][1] == "aborted", rows
+    # at least what the killed run had confirmed by its last stored poll (12 s of the 14
+    # s it ran), never more than the simulator's relay ran when it was killed
+    assert 10.0 <= rows[0][2] <= killed["pump_on_time_s"] + 1.0, (rows, killed)
+    assert rows[0][3] > 0, rows
+    import json
+
+    events = [json.loads(r[0]) for r in db_rows(db, "SELECT payload FROM outbox"
+                                                 " WHERE kind = 'lube'")]
+    ours = [e for e in events if e["cycle_no"] == 1]
+    assert len(ours) == 1 and abs(ours[0]["on_s"] - rows[0][2]) < 0.01, events

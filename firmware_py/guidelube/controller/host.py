@@ -51,9 +51,24 @@ class SafetyChecks(Base):
         """The relay's confirmed ON seconds so far in `cycle`'s pump phase (None: not
         pumping, or not a phase this process keeps the ledger of)."""
         led = self._ledger_at
-        if cycle.phase is not Phase.PUMPING or led is None or led.cycle_no != cycle.cycle_no:
+        if led is None or led.cycle_no != cycle.cycle_no:
+            return None
+        if cycle.phase is not Phase.PUMPING and self._ending is None:
             return None
         return led.delivered(self.relay.delivered_s())
+
+    def _stored_delivery(self) -> tuple[int, float] | None:
+        """The pump phase whose ON time is stored with the state: the one pumping, or the
+        one whose OFF does not read back (its record waits for it: a restart must record
+        what the relay did, not close it with no oil)."""
+        led = self._ledger_at
+        if led is None:
+            return None
+        if self.cycle.pump_on and led.cycle_no == self.cycle.state.cycle_no:
+            return led.cycle_no, led.delivered(self.relay.delivered_s())
+        if self._ending is not None and self._ending[0].cycle_no == led.cycle_no:
+            return led.cycle_no, led.delivered(self.relay.delivered_s())
+        return None
 
     def _save_delivery(self) -> None:
         """At every poll of a pump phase in which the relay's confirmed ON time grew, it is
@@ -61,8 +76,7 @@ class SafetyChecks(Base):
         what the relay did before it (up to its last poll), not the plan. Not while storage
         fails (the kept writes would grow by one a poll)."""
         led = self._ledger_at
-        if (led is None or not self.cycle.pump_on or self.store.write_error is not None
-                or led.cycle_no != self.cycle.state.cycle_no
+        if (led is None or self._stored_delivery() is None or self.store.write_error is not None
                 or not led.save_due(self.relay.delivered_s())):
             return
         led.saved_s = led.delivered(self.relay.delivered_s())
@@ -176,7 +190,7 @@ class SafetyChecks(Base):
 class SupervisorHost(Base):
     """What supervisors may do (supervisors.SupervisorHost)."""
 
-    _fault_cause: str | None  # the controller's: the supervisor whose fault holds the cycle
+    _fault_causes: set[str]  # the controller's: the supervisors whose faults hold the cycle
 
     def alarm(self, code: str, message: str, details: dict[str, Any] | None = None) -> bool:
         return self.store.raise_alarm(code, message, self.clock.time(), details)
@@ -188,9 +202,12 @@ class SupervisorHost(Base):
         self._fault(self.clock.time(), cause, reason)
 
     def release(self, cause: str) -> None:
-        if self._fault_cause == cause:
-            self._fault_cause = None
-            self._apply(self.cycle.clear_fault(self.clock.monotonic()), self.clock.time())
+        """`cause`'s fault is over: the cycle leaves its fault when no other rule's holds
+        it (a low level refilled does not release a stuck relay's latch)."""
+        if cause in self._fault_causes:
+            self._fault_causes.discard(cause)
+            if not self._fault_causes:
+                self._apply(self.cycle.clear_fault(self.clock.monotonic()), self.clock.time())
 
     def force_relay_off(self, why: str) -> None:
         self.relay.force_off(why)

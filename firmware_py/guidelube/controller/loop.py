@@ -134,7 +134,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         self.readings: Mapping[str, Reading] = {}
         self.signals = SignalView.empty()  # this tick's readings, judged once
         self.view: dict[str, Any] = {}  # the latest values, for telemetry and the demo
-        self._fault_cause: str | None = None
+        self._fault_causes: set[str] = set()  # the rules whose faults hold the cycle
         self._skip_reason = ""
         self._deferred: list[Callable[[], None]] = []
         self._trips_seen = 0  # relay guard cuts at max_on_s already alarmed
@@ -174,7 +174,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         self._restored_alarms = set(self.store.active_codes())
         restored = self.persistence.restore(now)
         if restored.cycle is not None:
-            self._fault_cause, self.job = restored.fault_cause, restored.job
+            self._fault_causes, self.job = set(restored.fault_causes), restored.job
             self.cycle = LubricationCycle(self.cfg.control, restored.cycle)
             if restored.delivered_s is not None:  # a pump phase a restart cut in two
                 mono = self.clock.monotonic()
@@ -182,7 +182,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
                                               mono, mono, before_s=restored.delivered_s)
             # a pump phase resumed after a restart runs for what is left of it; the
             # pressure supervisor does not judge that fragment (shorter than the build-up)
-            self.persistence.repair_open_cycles(now, restored.cycle, self._state_dict)
+            self.persistence.repair_open_cycles(now, restored.cycle, self._state_dict,
+                                                restored.stored_delivery)
         self.persistence.started(now, self.models)
         self._started = True
         self._publish_state("online")
@@ -195,9 +196,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
 
     def _state_dict(self, cycle: CycleState | None = None) -> dict[str, Any]:
         cycle = cycle or self.cycle.state
-        return self.persistence.state_dict(cycle, fault_cause=self._fault_cause, job=self.job,
-                                           mode=self.mode,
-                                           delivered_s=self.phase_delivered_s(cycle))
+        return self.persistence.state_dict(cycle, fault_causes=self._fault_causes, job=self.job,
+                                           mode=self.mode, delivery=self._stored_delivery())
 
     def save_state(self) -> None:
         self.store.save_cycle_state(self._state_dict(), self.clock.time())
@@ -475,7 +475,7 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
 
     # -- faults, and what supervisors may do (supervisors.SupervisorHost) -------------
     def _fault(self, now: float, cause: str, reason: str) -> None:
-        self._fault_cause = cause
+        self._fault_causes.add(cause)
         self._apply(self.cycle.fault(self.clock.monotonic(), reason), now)
         self.relay.request(False)
 

@@ -10,7 +10,7 @@ supervisors through their own `restore` and hands the rest back as a `Restored` 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -18,6 +18,7 @@ from guidelube.clock import Clock
 from guidelube.config import Config
 from guidelube.controller.models import ModelSet
 from guidelube.controller.supervisors import Supervisors
+from guidelube.core.control_law import oil_ml
 from guidelube.core.cycle import CycleState, Phase, upgrade_wall_deadlines
 from guidelube.state import CycleEnd, StateStore, local_day
 
@@ -33,11 +34,14 @@ class Restored:
     in place). `cycle` None: nothing usable was stored, a new cycle starts."""
 
     cycle: CycleState | None = None
-    fault_cause: str | None = None
+    fault_causes: tuple[str, ...] = ()  # the rules whose faults held the cycle
     job: dict[str, float] | None = None
     # the relay's confirmed ON seconds in the pump phase being resumed, as stored by the
     # process before (None: not stored, a state from a guidelube that did not store it)
     delivered_s: float | None = None
+    # the stored (cycle_no, confirmed ON seconds) of a phase whatever the state's phase (a
+    # phase whose OFF did not read back before the stop: its record is still open)
+    stored_delivery: tuple[int, float] | None = None
 
 
 class CyclePersistence:
@@ -50,9 +54,9 @@ class CyclePersistence:
         self.store = store
         self.supervisors = supervisors
 
-    def state_dict(self, cycle: CycleState, *, fault_cause: str | None,
+    def state_dict(self, cycle: CycleState, *, fault_causes: Collection[str],
                    job: dict[str, float] | None, mode: str,
-                   delivered_s: float | None = None) -> dict[str, Any]:
+                   delivery: tuple[int, float] | None = None) -> dict[str, Any]:
         """What survives a restart, as of now: `cycle` is the cycle state to store (a
         cycle the machine has started but not yet recorded is not stored); `delivered_s`
         the relay's confirmed ON seconds so far in its pump phase (oil is what the relay
@@ -70,10 +74,14 @@ class CyclePersistence:
             saved = rule.saved()
             if saved is not None:
                 state[rule.name] = saved
-        state.update(fault_cause=fault_cause, job=job, mode=mode)
-        if cycle.phase is Phase.PUMPING and delivered_s is not None:
-            state["phase_delivered"] = {"cycle_no": cycle.cycle_no,
-                                        "delivered_s": max(0.0, float(delivered_s))}
+        causes = sorted(fault_causes)
+        # every rule whose fault holds the cycle (one releasing its own leaves the others'),
+        # and the first as `fault_cause`, the field a state before this one was read from
+        state.update(fault_cause=causes[0] if causes else None, fault_causes=causes, job=job,
+                     mode=mode)
+        if delivery is not None:
+            state["phase_delivered"] = {"cycle_no": delivery[0],
+                                        "delivered_s": max(0.0, float(delivery[1]))}
         return state
 
     @staticmethod
@@ -88,6 +96,22 @@ class CyclePersistence:
         if isinstance(v, bool) or not isinstance(v, int | float) or not v >= 0:
             return None
         return min(float(v), state.decision.pri_s)
+
+    def _stored(self, data: Mapping[str, Any]) -> tuple[int, float] | None:
+        """The stored phase delivery as (cycle_no, seconds), whatever the state's phase,
+        at most the pump's max_on_s plus its module's watchdog (a damaged file cannot add
+        more oil than a relay can give); None when not stored or not usable."""
+        got = data.get("phase_delivered")
+        if not isinstance(got, dict):
+            return None
+        no, v = got.get("cycle_no"), got.get("delivered_s")
+        if (isinstance(no, bool) or not isinstance(no, int) or isinstance(v, bool)
+                or not isinstance(v, int | float) or not v >= 0):
+            return None
+        sig = self.cfg.io.signals.get(self.cfg.controller.signals.pump_relay)
+        dev = self.cfg.io.devices.get(sig.device) if sig is not None else None
+        cap = self.cfg.pump.max_on_s + (dev.watchdog_timeout_s if dev is not None else 0.0)
+        return no, min(float(v), cap)
 
     def _elapsed_since_save(self, data: Mapping[str, Any], mono: float) -> float | None:
         """Monotonic seconds since the state was saved: known on the same boot only (the
@@ -131,10 +155,13 @@ class CyclePersistence:
             log.info("stored state from another boot (%s): how long the box was down is "
                      "unknown; a pump phase gets what was left, a pause is over",
                      data.get("boot_id") or "unknown")
-        fault_cause = data.get("fault_cause")
+        listed = data.get("fault_causes")
+        one = data.get("fault_cause")
+        causes = (tuple(str(c) for c in listed if isinstance(c, str))
+                  if isinstance(listed, list) else (one,) if isinstance(one, str) else ())
         for rule in self.supervisors.rules:
             saved = data.get(rule.name)
-            rule.restore(saved if isinstance(saved, dict) else None, fault_cause)
+            rule.restore(saved if isinstance(saved, dict) else None, causes)
         job = data.get("job")
         if state.phase is Phase.PUMPING and self.store.open_cycle() is None:
             # the cycle row was closed but the state not (cannot happen: same transaction);
@@ -152,23 +179,38 @@ class CyclePersistence:
             idle.moved_since_lube = bool(saved_idle.get("moved_since_lube", False))
         else:
             idle.last_lube_at = self._last_lube_mono(now, mono)
-        return Restored(state, fault_cause, dict(job) if isinstance(job, dict) else None,
-                        self._delivered(data, state))
+        return Restored(state, causes, dict(job) if isinstance(job, dict) else None,
+                        self._delivered(data, state), self._stored(data))
 
     def repair_open_cycles(self, now: float, state: CycleState,
-                           snapshot: Callable[[], dict[str, Any]]) -> None:
+                           snapshot: Callable[[], dict[str, Any]],
+                           stored: tuple[int, float] | None = None) -> None:
         """A cycle row left 'pumping' that the stored state does not continue cannot be
-        resumed: close it with no oil, and say so (a bug or a damaged file, never normal).
+        resumed: close it, and say so. With the relay's ON time stored for it (the box
+        stopped while the phase's OFF did not read back: a welded relay), with that and
+        its event/lube; else with no oil (a bug or a damaged file, never normal).
         `snapshot`: the state to commit with each repair (the controller's, as of now)."""
         keep = state.cycle_no if state.phase is Phase.PUMPING else None
         for c in self.store.open_cycles():  # an index look-up, not the last 1000 records
-            if c["cycle_no"] != keep:
-                self.store.end_cycle(
-                    CycleEnd(c["cycle_no"], now, "aborted", 0.0, 0.0, c["mode"], c["level"],
-                             local_day(c["started_at"])), snapshot())
-                self.store.raise_alarm("cycle_record_repaired",
-                                       f"cycle {c['cycle_no']} left open: closed with no oil",
-                                       now)
+            if c["cycle_no"] == keep:
+                continue
+            on_s = stored[1] if stored is not None and stored[0] == c["cycle_no"] else 0.0
+            oil = oil_ml(on_s, self.cfg.control.pump_flow_ml_min)
+            event = None
+            if on_s > 0:
+                event = {"time": now, "cycle_no": c["cycle_no"], "mode": c["mode"],
+                         "run_mode": c.get("run_mode"), "level": c["level"],
+                         "pri_s": c.get("pri_s"), "on_s": on_s, "oil_ml": oil,
+                         "status": "aborted",
+                         "reasons": ["recorded at the next start with the relay's stored ON "
+                                     "time: the box stopped before the phase's OFF read back"]}
+            self.store.end_cycle(
+                CycleEnd(c["cycle_no"], now, "aborted", on_s, oil, c["mode"], c["level"],
+                         local_day(c["started_at"])), snapshot(), event)
+            what = (f"closed with the relay's stored ON time, {on_s:.1f} s" if on_s > 0
+                    else "closed with no oil")
+            self.store.raise_alarm("cycle_record_repaired",
+                                   f"cycle {c['cycle_no']} left open: {what}", now)
 
     def started(self, now: float, models: ModelSet) -> None:
         """At start, after the restore: old records pruned, the models in use recorded,

@@ -31,7 +31,7 @@ Decision-time components (asked once per cycle by the decision, not per poll):
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, ClassVar, Protocol
@@ -129,8 +129,9 @@ class Supervisor:
         come later (the loop ticks then, with fresh readings); None: the next poll will do."""
         return None
 
-    def restore(self, saved: Mapping[str, Any] | None, fault_cause: str | None) -> None:
-        """At start-up, from what `saved` returned before the restart."""
+    def restore(self, saved: Mapping[str, Any] | None, fault_causes: Collection[str]) -> None:
+        """At start-up, from what `saved` returned before the restart; `fault_causes`: the
+        rules whose faults held the cycle then (each releases only its own)."""
 
 
 # -- signals ----------------------------------------------------------------------------
@@ -394,7 +395,7 @@ class PressureSupervisor(Supervisor):
         left = None if self.retry_at is None else max(0.0, self.retry_at - self._mono)
         return {"failures": self.failures, "latched": self.latched, "retry_in_s": left}
 
-    def restore(self, saved: Mapping[str, Any] | None, fault_cause: str | None) -> None:
+    def restore(self, saved: Mapping[str, Any] | None, fault_causes: Collection[str]) -> None:
         p = saved or {}
         self.failures = int(p.get("failures", 0))
         self.latched = bool(p.get("latched", False))
@@ -476,8 +477,8 @@ class LowLevelSupervisor(Supervisor):
         if not self.low:
             host.release("low_level")
 
-    def restore(self, saved: Mapping[str, Any] | None, fault_cause: str | None) -> None:
-        if fault_cause == "low_level":
+    def restore(self, saved: Mapping[str, Any] | None, fault_causes: Collection[str]) -> None:
+        if "low_level" in fault_causes:
             # stopped for low oil before the restart: released when the switch reads OK
             # for the debounce count again, as if it had never restarted
             self.low = True
@@ -591,8 +592,8 @@ class StuckRelaySupervisor(Supervisor):
         host.clear("relay_stuck")
         host.release("relay_stuck")
 
-    def restore(self, saved: Mapping[str, Any] | None, fault_cause: str | None) -> None:
-        if fault_cause == "relay_stuck":
+    def restore(self, saved: Mapping[str, Any] | None, fault_causes: Collection[str]) -> None:
+        if "relay_stuck" in fault_causes:
             self.stuck = True  # stopped for a stuck relay before the restart: still latched
 
 
