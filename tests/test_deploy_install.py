@@ -41,6 +41,12 @@ def test_unit_is_a_notify_service_with_watchdog_restart_user_state_and_sandbox()
     assert s["ExecStart"][0].endswith("guidelube run --config /etc/guidelube/guidelube.toml")
 
 
+def test_unit_keeps_a_runtime_directory_across_restarts_for_the_unwritten_marker():
+    s = _unit_settings()  # a stop that lost changes may leave its marker there
+    assert s["RuntimeDirectory"] == ["guidelube"]
+    assert s["RuntimeDirectoryPreserve"] == ["yes"]
+
+
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="no systemd here")
 def test_systemd_analyze_verify_accepts_the_unit(tmp_path):
     # verify checks that ExecStart exists: point it at this checkout's console script,

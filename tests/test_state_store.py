@@ -249,3 +249,66 @@ def test_model_files_are_written_world_readable_whatever_the_umask(tmp_path):
         os.umask(old)
     # the service runs as its own user: a model written by root or a deploy user is 0644
     assert oct((tmp_path / "model.json").stat().st_mode & 0o777) == "0o644"
+
+
+class _FullDisk(StateStore):
+    """Every transaction fails as SQLite fails on a full disk, once `full` is set."""
+
+    full = False
+
+    def transaction(self):  # type: ignore[override]
+        from contextlib import contextmanager
+
+        if self.full:
+            @contextmanager
+            def failing():
+                raise sqlite3.OperationalError("database or disk is full")
+                yield  # pragma: no cover
+
+            return failing()
+        return super().transaction()
+
+
+def test_a_close_that_cannot_write_kept_changes_logs_each_as_json_and_marks_its_reserved_room(
+        tmp_path, caplog):
+    import logging
+    import os
+
+    from guidelube.state import unwritten
+
+    store = _FullDisk(tmp_path / "s.db")
+    marker = tmp_path / "s.db.unwritten"
+    room = os.stat(marker)
+    assert room.st_size == unwritten.MARKER_BYTES and not marker.read_bytes().strip()
+    _begin(store, 1, 100.0)
+    store.full = True
+    _end(store, 1, 120.0)
+    _begin(store, 2, 150.0)
+    with caplog.at_level(logging.ERROR, logger="guidelube.state.store"):
+        store.close()
+    assert store.lost == 2
+    records = [json.loads(m) for m in caplog.messages if m.startswith("{")]
+    assert [r["unwritten"] for r in records] == ["end_cycle", "begin_cycle"]
+    assert records[0]["end"]["cycle_no"] == 1 and records[0]["end"]["on_s"] == 20.0
+    assert records[1]["cycle_no"] == 2 and "cycle_state" not in records[1]
+    after = os.stat(marker)  # written over its own bytes: no new room needed on a full disk
+    assert (after.st_ino, after.st_size) == (room.st_ino, room.st_size)
+    assert unwritten.read_marker(tmp_path / "s.db") == {
+        "changes": 2, "cycles": [1, 2], "error": "end_cycle: database or disk is full"}
+    unwritten.clear_marker(tmp_path / "s.db")
+    assert unwritten.read_marker(tmp_path / "s.db") is None
+    assert marker.stat().st_size == unwritten.MARKER_BYTES
+
+
+def test_the_unwritten_marker_goes_to_the_runtime_directory_when_its_room_is_gone(
+        tmp_path, monkeypatch):
+    from guidelube.state import unwritten
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    monkeypatch.setenv("RUNTIME_DIRECTORY", str(run_dir))
+    db = tmp_path / "s.db"  # never reserved: the state directory gave no room at start
+    assert unwritten.write_marker(db, {"changes": 3, "cycles": [7]}) == run_dir / "s.db.unwritten"
+    assert unwritten.read_marker(db) == {"changes": 3, "cycles": [7]}
+    unwritten.clear_marker(db)
+    assert unwritten.read_marker(db) is None and not list(run_dir.iterdir())

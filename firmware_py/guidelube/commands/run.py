@@ -202,6 +202,11 @@ def run_handler(args: argparse.Namespace) -> int:
         # clean stop; under Restart= the next start tries the OFF again at once
         log.error("stopped with the pump relay's OFF not read back: exit 1")
         return 1
+    if store is not None and store.lost:
+        # the state disk still failing at the stop: what it kept in memory is in the journal
+        # only (state/unwritten.py); not a clean stop, and the next start says so
+        log.error("stopped with %d state changes not written: exit 1", store.lost)
+        return 1
     return 0
 
 

@@ -20,7 +20,7 @@ from guidelube.controller.models import ModelSet
 from guidelube.controller.supervisors import Supervisors
 from guidelube.core.control_law import oil_ml
 from guidelube.core.cycle import CycleState, Phase, upgrade_wall_deadlines
-from guidelube.state import CycleEnd, StateStore, local_day
+from guidelube.state import CycleEnd, StateStore, local_day, unwritten
 
 log = logging.getLogger(__name__)
 
@@ -225,6 +225,24 @@ class CyclePersistence:
                 self.store.set_model(slot, v["source"], v["identity"], v.get("name"), now)
         for slot, err in models.errors.items():
             self.store.raise_alarm("model_invalid", f"{slot}: {err}", now)
+        self.records_lost(now)
+
+    def records_lost(self, now: float) -> None:
+        """The last stop could not write what it kept (its marker, state/unwritten.py):
+        `records_lost`, and the marker blanked once the alarm is in the file."""
+        store = self.store
+        lost = unwritten.read_marker(store.path)
+        if lost is None:
+            return
+        cycles = lost.get("cycles") or []
+        which = f" (cycles {', '.join(map(str, cycles))})" if cycles else ""
+        store.raise_alarm("records_lost", (
+            f"the last stop could not write {lost.get('changes') or 'some'} state changes"
+            f"{which}: their records and event/lube are not in this file or the counters, "
+            "only in that stop's journal (one JSON line each, priority err)"), now, lost)
+        if store.start_problem is None and store.write_error is None \
+                and not store.pending_writes:
+            unwritten.clear_marker(store.path)
 
     def check_storage(self, now: float) -> None:
         """A state database that cannot be written (a full disk) never stops the loop: the

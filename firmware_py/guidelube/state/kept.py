@@ -2,7 +2,8 @@
 
 `KeptWrites` owns them, in order, and why writing failed: a write that fails is kept with
 every write after it, and `flush()` writes them when storage works again. Nothing is lost
-unless the process dies before the flush (docs/controller.md, "Durable state").
+unless the process dies before the flush, or stops while storage still fails: then
+`lost_at_stop` says what was lost (state/unwritten.py; docs/controller.md, "Durable state").
 """
 
 from __future__ import annotations
@@ -14,7 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from guidelube.state import unwritten
+
 log = logging.getLogger("guidelube.state.store")
+
+Describe = Callable[[], dict[str, Any]]
 
 # writes kept while storage fails; past this the oldest cutting windows are dropped first
 PENDING_LIMIT = 10_000
@@ -26,7 +31,9 @@ class KeptWrites:
         # why the store runs in memory (its file could not be used at start), or None:
         # nothing then reaches the file, for the whole run
         self.start_problem = start_problem
-        self.pending: list[tuple[str, Callable[[], Any]]] = []
+        # (what, the write, its record as the journal line of a stop that loses it)
+        self.pending: list[tuple[str, Callable[[], Any], Describe]] = []
+        self.lost = 0  # changes a stop could not write (lost_at_stop)
         self.error: str | None = None  # why writes are being kept, while they are
         # (st_dev, st_ino) of the file the store opened, and why the path stopped being it
         # (deleted or replaced while running: SQLite goes on writing to the old file, which
@@ -71,11 +78,14 @@ class KeptWrites:
             log.error("%s", self.detached)
         return self.detached
 
-    def write(self, what: str, run: Callable[[], Any]) -> tuple[bool, Any]:
+    def write(self, what: str, run: Callable[[], Any],
+              describe: Describe | None = None) -> tuple[bool, Any]:
         """(True, result) when written now; (False, None) when kept for flush(): storage
-        failed now, or earlier writes are still waiting (the order is kept)."""
+        failed now, or earlier writes are still waiting (the order is kept). `describe`
+        gives the change as a record, for the journal of a stop that cannot write it."""
+        entry = (what, run, describe or (lambda: {"unwritten": what}))
         if self.pending:
-            self._keep(what, run)
+            self._keep(entry)
             self.flush()
             return False, None
         try:
@@ -84,17 +94,18 @@ class KeptWrites:
             raise  # a constraint broken is a bug in the caller, not the disk
         except (sqlite3.DatabaseError, OSError) as exc:
             self._failed(what, exc)
-            self._keep(what, run)
+            self._keep(entry)
             return False, None
 
-    def _keep(self, what: str, run: Callable[[], Any]) -> None:
+    def _keep(self, entry: tuple[str, Callable[[], Any], Describe]) -> None:
+        what = entry[0]
         if (what == "save_cycle_state" and self.pending
                 and self.pending[-1][0] == "save_cycle_state"):
-            self.pending[-1] = (what, run)  # only the newest state matters
+            self.pending[-1] = entry  # only the newest state matters
             return
-        self.pending.append((what, run))
+        self.pending.append(entry)
         if len(self.pending) > PENDING_LIMIT:
-            for i, (w, _) in enumerate(self.pending):
+            for i, (w, _, _) in enumerate(self.pending):
                 if w == "record_cut":
                     del self.pending[i]
                     log.warning("state storage failing: a cutting window was dropped")
@@ -113,7 +124,7 @@ class KeptWrites:
         if self.start_problem is not None or self.detached is not None:
             return False
         while self.pending:
-            what, run = self.pending[0]
+            what, run, _ = self.pending[0]
             try:
                 run()
             except sqlite3.IntegrityError as exc:
@@ -127,3 +138,19 @@ class KeptWrites:
                         self.path)
         self.error = None
         return True
+
+    def lost_at_stop(self) -> int:
+        """At a stop whose storage still fails: each kept change as one journal line of
+        JSON at err, and a marker for the next start (records_lost). How many were lost."""
+        records = [describe() for _, _, describe in self.pending]
+        self.lost = len(records)
+        cycles = unwritten.cycles_of(records)
+        log.error("%s: %d state changes could not be written (%s): lost at this stop, each "
+                  "follows as one JSON line%s; the next start raises records_lost",
+                  self.path, len(records), self.write_error,
+                  f" (cycles {', '.join(map(str, cycles))})" if cycles else "")
+        for record in records:
+            log.error("%s", unwritten.line(record))
+        unwritten.write_marker(self.path, {"changes": len(records), "cycles": cycles,
+                                           "error": self.write_error})
+        return self.lost

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from guidelube.errors import DataFileError
-from guidelube.state import outbox
+from guidelube.state import outbox, unwritten
 from guidelube.state.integrity import DeferredCheck, check_failed_marker, check_pages
 from guidelube.state.kept import KeptWrites
 
@@ -55,7 +55,8 @@ def _deferrable(
             def run() -> Any:
                 return fn(self, *args, **kwargs)
 
-            done, value = self._kept.write(fn.__name__, run)
+            done, value = self._kept.write(fn.__name__, run, lambda: unwritten.describe(
+                fn, (self, *args), kwargs))
             return value if done else result(self, *args, **kwargs)
 
         return method
@@ -275,6 +276,7 @@ class StateStore(StateReads):
                         check_pages(self.conn)
                     self._integrity.state = "checked" if check_integrity else "deferred"
                     self._kept.opened()
+                    unwritten.reserve(self.path)  # the marker's room, while there is some
             # active alarm codes, so that the loop's per-tick "clear if raised" costs no I/O
             self._active = {
                 str(r[0]) for r in self.conn.execute(
@@ -337,6 +339,11 @@ class StateStore(StateReads):
         return self._kept.start_problem
 
     @property
+    def lost(self) -> int:
+        """Changes the stop could not write (0 until close() found storage still failing)."""
+        return self._kept.lost
+
+    @property
     def pending_writes(self) -> int:
         return len(self._kept.pending)
 
@@ -368,10 +375,10 @@ class StateStore(StateReads):
         return int(seq) if seq is not None else None
 
     def close(self) -> None:
-        """Safe to call twice. Writes still kept for storage are tried once more."""
-        if self._kept.pending and not self.flush():
-            log.error("%s: %d state changes could not be written (%s)", self.path,
-                      len(self._kept.pending), self.write_error)
+        """Safe to call twice. Writes still kept for storage are tried once more; what they
+        cannot write is lost: said, and `lost` counts it (KeptWrites.lost_at_stop)."""
+        if self._kept.pending and not self.flush() and not self._kept.lost:
+            self._kept.lost_at_stop()
         try:
             self.conn.close()
         except sqlite3.Error:
@@ -555,7 +562,9 @@ class StateStore(StateReads):
         self._active.add(code)  # active now, for the alarm output, even if kept for later
         log.error("alarm raised: %s: %s", code, message)
         done, raised = self._kept.write("raise_alarm", lambda: self._raise_alarm_tx(
-            code, message, at, details))
+            code, message, at, details), lambda: {"unwritten": "raise_alarm", "code": code,
+                                                  "message": message, "at": at,
+                                                  "details": details or {}})
         return bool(raised) if done else True
 
     def _raise_alarm_tx(self, code: str, message: str, at: float,
@@ -581,7 +590,9 @@ class StateStore(StateReads):
             return False
         self._active.discard(code)
         log.info("alarm cleared: %s", code)
-        done, cleared = self._kept.write("clear_alarm", lambda: self._clear_alarm_tx(code, at))
+        done, cleared = self._kept.write("clear_alarm", lambda: self._clear_alarm_tx(code, at),
+                                         lambda: {"unwritten": "clear_alarm", "code": code,
+                                                  "at": at})
         return bool(cleared) if done else True
 
     def _clear_alarm_tx(self, code: str, at: float) -> bool:
