@@ -391,3 +391,31 @@ def test_a_stall_after_the_last_read_of_on_counts_at_most_the_module_watchdog(bo
         assert abs(guard.delivered_s() - before - 12.5) < 1e-6
     finally:
         guard.close()
+
+
+def test_a_relay_found_on_at_start_counts_from_its_first_read_of_on():
+    # a box started on a relay a killed run left welded ON: the start's OFF reads it back
+    # ON (RelayReadOther) with no period open. What it reads from then on is oil, until the
+    # OFF reads back (ended at the last read of ON): 0 s were counted before
+    class Welded(Coil):
+        def write(self, on: bool) -> bool:
+            self.writes.append(on)
+            if not on and self.welded:
+                raise RelayReadOther("OFF read back ON")
+            self.on = on
+            return True
+
+    coil, clock = Welded(), SimulatedClock()
+    coil.welded = True
+    guard = RelayGuard(coil.write, clock, max_on_s=60, min_off_s=0, watchdog_period_s=60)
+    assert not guard.start()  # the OFF read back ON
+    try:
+        for _ in range(5):
+            clock.advance(2.0)
+            guard.force_off("retry")  # each retry reads it ON again
+        coil.welded = False
+        clock.advance(2.0)
+        assert guard.force_off("retry")  # the weld let go: OFF read back
+        assert abs(guard.delivered_s() - 10.0) < 1e-6  # first to last read of ON
+    finally:
+        guard.close()

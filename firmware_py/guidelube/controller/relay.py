@@ -289,6 +289,14 @@ class RelayGuard:
             else:
                 if self._read_other and self._on_confirmed_at is not None:
                     self._seen_on_at = now  # its read-back read it ON: ON until now
+                elif self._read_other:
+                    # read ON with no period open: after reads that failed, ON throughout
+                    # from the last read of ON (as `observed`: no ON written since); with
+                    # none (a box started on a relay a killed run left welded ON), from
+                    # this read: what it reads from now on is oil
+                    start = self._unread_from if self._unread_from is not None else now
+                    self._on_confirmed_at, self._seen_on_at = start, now
+                    self._unread_since = self._unread_from = None
                 self._on = True  # not read back: possibly ON
                 self._confirmed = False
                 if self._off_pending_since is None:
