@@ -197,17 +197,33 @@ def run_handler(args: argparse.Namespace) -> int:
             if store is not None:
                 store.close()
         lock.release()
+    return _stop_exit_code(ctl, store, log)
+
+
+def _stop_exit_code(ctl: Any, store: Any, log: logging.Logger) -> int:
+    """1 with one err line per reason when the stop was not clean, else 0: under Restart=
+    the next start tries again at once, and a supervisor sees the service failed."""
+    unclean = []
     if ctl is not None and ctl.relay.is_on:
-        # the stop could not confirm the relay OFF (welded, or the module gone): not a
-        # clean stop; under Restart= the next start tries the OFF again at once
-        log.error("stopped with the pump relay's OFF not read back: exit 1")
-        return 1
+        # the stop could not confirm the relay OFF (welded, or the module gone); the next
+        # start tries the OFF again at once
+        unclean.append("stopped with the pump relay's OFF not read back: exit 1")
+    elif ctl is not None:
+        from guidelube.controller.supervisors import StuckRelaySupervisor
+
+        # the relay reads back OFF but the pump runs on (a welded contact, a pump wired
+        # past it): nothing the box switches stops it
+        why = ctl.supervisors.get(StuckRelaySupervisor).pump_may_run()
+        if why is not None:
+            unclean.append(f"stopped while the pump may still be running ({why}; its relay "
+                           "reads back OFF): exit 1")
     if store is not None and store.lost:
         # the state disk still failing at the stop: what it kept in memory is in the journal
-        # only (state/unwritten.py); not a clean stop, and the next start says so
-        log.error("stopped with %d state changes not written: exit 1", store.lost)
-        return 1
-    return 0
+        # only (state/unwritten.py); the next start says so
+        unclean.append(f"stopped with {store.lost} state changes not written: exit 1")
+    for line in unclean:
+        log.error("%s", line)
+    return 1 if unclean else 0
 
 
 def _clock_step(text: str) -> tuple[float, float]:

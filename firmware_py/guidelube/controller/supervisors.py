@@ -546,6 +546,7 @@ class StuckRelaySupervisor(Supervisor):
     stuck: bool = False  # latched until acknowledged with the switch open
     running: bool | None = None  # the switch at the last poll (None: unread)
     relay_off: bool = False  # the relay read back OFF at the last poll
+    off_for_s: float | None = None  # how long the relay had been OFF at the last poll
     _running_since: float | None = None
 
     def on_poll(self, now: float, relay_off_since: float | None, running: bool | None) -> Verdict:
@@ -565,8 +566,26 @@ class StuckRelaySupervisor(Supervisor):
             return Verdict.ALARM
         return Verdict.OK
 
+    def pump_may_run(self) -> str | None:
+        """Why the pump may still be running though its relay reads back OFF (the box's last
+        word on it, for a stop), or None. relay_stuck latched, unless the last poll showed
+        the pump stopped as `alarm-ack` wants it (relay read back OFF, the switch read
+        open); or the switch closed at the last poll `detect_s` or more after the relay went
+        OFF (sooner is the pressure falling)."""
+        rest_seen = self.relay_off and (not self.signal or self.running is False)
+        if self.stuck and not rest_seen:
+            switch = "closed" if self.running else "unread"
+            return "relay_stuck active" + (f", the pressure switch {switch}" if self.signal
+                                           else "")
+        if (self.signal and self.relay_off and self.running and self.off_for_s is not None
+                and self.off_for_s >= self.detect_s):
+            return (f"the pressure switch closed {self.off_for_s:.0f} s after the relay read "
+                    "back OFF")
+        return None
+
     def poll(self, p: Poll, host: SupervisorHost) -> None:
         self.relay_off = p.relay_off_since is not None
+        self.off_for_s = None if p.relay_off_since is None else p.mono - p.relay_off_since
         if p.relay_read_on and not self.stuck:
             self.stuck = True
             what = ("pump relay read back ON after its OFF: relay stuck (welded?); pump "
