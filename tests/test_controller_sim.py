@@ -377,3 +377,69 @@ def test_a_low_level_fault_and_its_refill_leave_the_stuck_relay_latched(sim_rig,
     r.run_for(5)
     assert "relay_stuck" not in r.store.active_codes()
     assert r.sim.state()["pump_starts"] == 2
+
+
+def _restart(r, edit=None):  # type: ignore[no-untyped-def]
+    """Stop the controller (its shutdown path) and start a new one on the same state;
+    `edit` may change the stored state in between (a careless colleague's hand)."""
+    import json
+    import sqlite3
+
+    r.ctl.close()
+    if edit is not None:
+        conn = sqlite3.connect(str(r.cfg.state.db_path))
+        data = json.loads(conn.execute("SELECT state FROM cycle_state WHERE id = 1").fetchone()[0])
+        edit(data)
+        conn.execute("UPDATE cycle_state SET state = ? WHERE id = 1", (json.dumps(data),))
+        conn.commit()
+        conn.close()
+    r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
+    r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
+                       mode="ordinary")
+    r.ctl.start()
+
+
+def test_a_low_level_stop_held_across_a_restart_keeps_its_alarm_until_the_switch_reads_ok(sim_rig):
+    """A restart while the low-level stop held: the pump stayed in fault (right) but the
+    alarm and the alarm output were cleared as "its cause is gone" while the switch still
+    read low (a second cold attack). The rule judges it again at every poll that reads low."""
+    r = sim_rig(default_schedule(job_s=3600.0), mode="ordinary",
+                pump={"low_level_action": "stop", "low_level_debounce": 2})
+    r.sim.inject("low-level")
+    r.run_for(20)
+    assert "low_level" in r.store.active_codes()
+    starts = r.sim.state()["pump_starts"]
+    _restart(r)
+    r.run_for(60)
+    assert "low_level" in r.store.active_codes() and r.sim.served()["alarm_output"]
+    assert r.sim.state()["pump_starts"] == starts
+    r.sim.clear("low-level")
+    r.run_for(10)
+    assert "low_level" not in r.store.active_codes()
+    r.run_for(60)
+    assert r.sim.state()["pump_starts"] > starts
+
+
+@pytest.mark.parametrize("causes", [["bogus"], [], ["pressure"]])
+def test_a_stored_fault_no_rule_holds_is_dropped_and_the_pump_lubricates_again(sim_rig, causes):
+    """A stored fault cause that no rule holds after a restart (a damaged or hand-edited
+    state, a signal removed from the config) kept the pump in fault for ever with no
+    alarm (a second cold attack: 0 starts in 240 s). It is dropped, and a fault no cause
+    holds is over."""
+    r = sim_rig(default_schedule(job_s=3600.0), mode="ordinary",
+                pump={"low_level_action": "stop", "low_level_debounce": 2},
+                control={"ordinary_on_s": 10.0, "ordinary_off_s": 30.0})
+    r.sim.inject("low-level")
+    r.run_for(20)
+    assert r.ctl.cycle.state.phase.value == "fault"
+    r.sim.clear("low-level")
+
+    def edit(data):  # type: ignore[no-untyped-def]
+        data["fault_causes"] = causes
+        data["fault_cause"] = causes[0] if causes else None
+
+    _restart(r, edit)
+    starts = r.sim.state()["pump_starts"]
+    r.run_for(90)
+    assert r.sim.state()["pump_starts"] > starts
+    assert r.ctl.cycle.state.phase.value != "fault"

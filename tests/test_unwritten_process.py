@@ -105,8 +105,36 @@ def test_a_stop_that_cannot_write_its_kept_changes_exits_1_logs_them_and_the_nex
         assert "journal" in message and "cycles 1, 2" in message, message
         # recorded: the marker is blanked (its room kept), a later start raises nothing
         assert not (tmp_path / "state.db.unwritten").read_bytes().strip()
+        # and does not clear it as a cause gone: it waits for an acknowledgement (a second
+        # cold attack: the next ordinary restart cleared it within 30 s)
+        proc = _start(full, cfg, origin)
+        t3 = sim.state()["time"]
+        wait_for(sim, lambda s: s["time"] - t3 >= 30, machine_s=60)
+        rc3, err3 = _stop(proc)
+        proc = None
+        assert rc3 == 0, err3[-3000:]
+        assert db_rows(db, "SELECT cleared_at FROM alarms WHERE code = 'records_lost'") \
+            == [(None,)]
     finally:
         if proc is not None:
             proc.kill()
             proc.communicate()
         sim.stop()
+
+
+def test_a_marker_rewritten_to_another_size_still_raises_records_lost(tmp_path):
+    # a second cold attack: the marker's JSON without its padding (an editor, jq, cp) or
+    # garbage was blanked at the store's open before it was read: no records_lost
+    from guidelube.state import StateStore, unwritten
+
+    db = tmp_path / "state.db"
+    StateStore(db, machine="m1").close()
+    marker = unwritten.marker_path(db)
+    for text in (b'{"changes": 7, "cycles": [1, 2]}', b"\x00garbage\xff" * 10):
+        marker.write_bytes(text)
+        StateStore(db, machine="m1").close()  # the open reserves the marker's room
+        got = unwritten.read_marker(db)
+        assert got is not None, text
+        unwritten.clear_marker(db)
+        assert unwritten.read_marker(db) is None
+        assert marker.stat().st_size == unwritten.MARKER_BYTES

@@ -162,6 +162,18 @@ class CyclePersistence:
         for rule in self.supervisors.rules:
             saved = data.get(rule.name)
             rule.restore(saved if isinstance(saved, dict) else None, causes)
+        # a stored cause no rule holds now (its signal gone from the config, a damaged
+        # file) would keep the pump in fault for ever with no alarm: dropped, and a fault
+        # that no cause holds any more is over (as clear_fault: the next tick lubricates)
+        held = self.supervisors.held_faults()
+        if set(causes) - held:
+            log.warning("stored fault cause(s) %s held by no rule now: dropped",
+                        ", ".join(sorted(set(causes) - held)))
+        causes = tuple(c for c in causes if c in held)
+        if state.phase is Phase.FAULT and not causes:
+            log.warning("stored pump fault (%s) held by no rule now: cleared",
+                        state.fault_reason or "no reason")
+            state = replace(state, phase=Phase.IDLE, since=mono, until=None, fault_reason=None)
         job = data.get("job")
         if state.phase is Phase.PUMPING and self.store.open_cycle() is None:
             # the cycle row was closed but the state not (cannot happen: same transaction);

@@ -28,7 +28,7 @@ from typing import Any
 # reset (events that happened, not conditions that hold)
 RESTORED_LATCHING = frozenset({
     "pressure_not_reached", "pressure_before_start", "relay_stuck", "max_on_cut",
-    "cycle_record_repaired", "state_reset",
+    "cycle_record_repaired", "state_reset", "records_lost",
 })
 
 # alarms judged at each cycle's decision (raised or cleared there), not at every poll:

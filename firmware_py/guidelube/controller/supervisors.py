@@ -133,6 +133,12 @@ class Supervisor:
         """At start-up, from what `saved` returned before the restart; `fault_causes`: the
         rules whose faults held the cycle then (each releases only its own)."""
 
+    def held_faults(self) -> frozenset[str]:
+        """The fault causes this rule holds and will release (after `restore`): a stored
+        cause no rule holds (its signal gone from the config, a damaged file) would keep
+        the pump in fault for ever, with no alarm."""
+        return frozenset()
+
 
 # -- signals ----------------------------------------------------------------------------
 @dataclass
@@ -406,6 +412,12 @@ class PressureSupervisor(Supervisor):
                             if isinstance(left, int | float) else
                             0.0 if p.get("retry_at") is not None else None)
 
+    def held_faults(self) -> frozenset[str]:
+        # released by its retry or by alarm-ack (latched); neither without its switch
+        pending = self.retry_at is not None or self._retry_in_s is not None
+        return frozenset({"pressure"}) if self.signal and (self.latched or pending) \
+            else frozenset()
+
 
 # -- low oil level ----------------------------------------------------------------------
 @dataclass
@@ -449,11 +461,14 @@ class LowLevelSupervisor(Supervisor):
     def poll(self, p: Poll, host: SupervisorHost) -> None:
         was_low = self.low
         flag = p.flag(self.signal)
-        if self.on_poll(flag) is Verdict.ALARM:
-            stop = self.action == "stop"
+        stop = self.action == "stop"
+        confirmed = self.on_poll(flag) is Verdict.ALARM
+        if confirmed or (self.low and flag):
+            # raised when confirmed, and held (judged again) at every poll that reads it
+            # low: a low restored from before a restart is this process's judgement too
             host.alarm("low_level", f"reservoir low-level switch closed for {self.debounce} "
                        "polls" + (": pump stopped until refilled" if stop else ""))
-            if stop:
+            if stop and confirmed:
                 host.fault("low_level", "low oil level")
         elif was_low and not self.low:
             host.clear("low_level")
@@ -482,6 +497,11 @@ class LowLevelSupervisor(Supervisor):
             # stopped for low oil before the restart: released when the switch reads OK
             # for the debounce count again, as if it had never restarted
             self.low = True
+
+    def held_faults(self) -> frozenset[str]:
+        # released when its switch reads OK again: none without a switch or a stop action
+        return (frozenset({"low_level"}) if self.low and self.signal and self.action == "stop"
+                else frozenset())
 
 
 # -- over-temperature -------------------------------------------------------------------
@@ -615,6 +635,9 @@ class StuckRelaySupervisor(Supervisor):
         if "relay_stuck" in fault_causes:
             self.stuck = True  # stopped for a stuck relay before the restart: still latched
 
+    def held_faults(self) -> frozenset[str]:
+        return frozenset({"relay_stuck"}) if self.stuck else frozenset()  # alarm-ack
+
 
 # -- idle machine -----------------------------------------------------------------------
 @dataclass
@@ -685,6 +708,10 @@ class Supervisors:
     @property
     def codes(self) -> tuple[str, ...]:
         return tuple(c for r in [*self.rules, self.trust, self.plausibility] for c in r.codes)
+
+    def held_faults(self) -> frozenset[str]:
+        """Every fault cause some rule holds and will release (Supervisor.held_faults)."""
+        return frozenset().union(*(r.held_faults() for r in self.rules))
 
 
 def build_supervisors(cfg: Config, *, x_axis: bool) -> Supervisors:

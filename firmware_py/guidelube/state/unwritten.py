@@ -82,6 +82,10 @@ def reserve(db: Path) -> None:
     try:
         if path.exists() and path.stat().st_size == MARKER_BYTES:
             return
+        if path.exists() and path.read_bytes().strip():
+            # a marker of another size that holds something (an editor or `cp` rewrote it,
+            # or garbage): a loss not yet raised; read first, clear_marker makes its room
+            return
         with open(path, "wb") as f:
             f.write(b" " * MARKER_BYTES)
             f.flush()
@@ -156,7 +160,13 @@ def clear_marker(db: Path) -> None:
     try:
         _overwrite(path, b"")
     except OSError:
-        pass  # not reserved (never taken, or another size): reserve() makes it anew
+        try:  # not the reserved size (rewritten by hand): its room made anew, blank
+            with open(path, "wb") as f:
+                f.write(b" " * MARKER_BYTES)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError:
+            pass  # not there or not writable: reserve() tries again at the next open
     runtime = runtime_marker(db)
     if runtime is not None:
         try:
