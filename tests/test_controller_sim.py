@@ -286,6 +286,26 @@ def test_a_relay_welded_into_its_phase_is_recorded_with_its_real_on_time(sim_rig
     assert cycle["oil_ml"] == pytest.approx(cycle["on_s"] * 1.8, rel=1e-6)
 
 
+def _restart(r, edit=None):  # type: ignore[no-untyped-def]
+    """Stop the controller (its shutdown path) and start a new one on the same state;
+    `edit` may change the stored state in between (a careless colleague's hand)."""
+    import json
+    import sqlite3
+
+    r.ctl.close()
+    if edit is not None:
+        conn = sqlite3.connect(str(r.cfg.state.db_path))
+        data = json.loads(conn.execute("SELECT state FROM cycle_state WHERE id = 1").fetchone()[0])
+        edit(data)
+        conn.execute("UPDATE cycle_state SET state = ? WHERE id = 1", (json.dumps(data),))
+        conn.commit()
+        conn.close()
+    r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
+    r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
+                       mode="ordinary")
+    r.ctl.start()
+
+
 def test_a_relay_stuck_after_its_off_is_not_switched_on_again_until_acknowledged(sim_rig):
     """A relay whose contact welded (its module reads the output back OFF, the pump runs
     on: the pressure switch says so) raised `relay_stuck`, and the next cycle switched it
@@ -301,11 +321,7 @@ def test_a_relay_stuck_after_its_off_is_not_switched_on_again_until_acknowledged
     r.run_for(120)  # the next cycle was due 60 s after the first
     assert [c["cycle_no"] for c in r.cycles()] == [1], r.cycles()
     assert r.ctl.cycle.state.phase.value == "fault"
-    r.ctl.close()  # a restart keeps the latch
-    r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
-    r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
-                       mode="ordinary")
-    r.ctl.start()
+    _restart(r)  # a restart keeps the latch
     r.run_for(70)
     assert [c["cycle_no"] for c in r.cycles()] == [1]
     assert "relay_stuck" in r.store.active_codes()
@@ -362,11 +378,7 @@ def test_a_low_level_fault_and_its_refill_leave_the_stuck_relay_latched(sim_rig,
     r.sim.inject("low-level")
     r.run_for(20)
     if restart:
-        r.ctl.close()
-        r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
-        r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
-                           mode="ordinary")
-        r.ctl.start()
+        _restart(r)
         r.run_for(10)
     r.sim.clear("low-level")
     r.run_for(120)  # the low level is over; two cycles would have been due
@@ -377,26 +389,6 @@ def test_a_low_level_fault_and_its_refill_leave_the_stuck_relay_latched(sim_rig,
     r.run_for(5)
     assert "relay_stuck" not in r.store.active_codes()
     assert r.sim.state()["pump_starts"] == 2
-
-
-def _restart(r, edit=None):  # type: ignore[no-untyped-def]
-    """Stop the controller (its shutdown path) and start a new one on the same state;
-    `edit` may change the stored state in between (a careless colleague's hand)."""
-    import json
-    import sqlite3
-
-    r.ctl.close()
-    if edit is not None:
-        conn = sqlite3.connect(str(r.cfg.state.db_path))
-        data = json.loads(conn.execute("SELECT state FROM cycle_state WHERE id = 1").fetchone()[0])
-        edit(data)
-        conn.execute("UPDATE cycle_state SET state = ? WHERE id = 1", (json.dumps(data),))
-        conn.commit()
-        conn.close()
-    r.store = StateStore(r.cfg.state.db_path, machine="lathe-1")
-    r.ctl = Controller(r.cfg, r.io, r.clock, r.store, ModelSet.load(r.cfg.models),
-                       mode="ordinary")
-    r.ctl.start()
 
 
 def test_a_low_level_stop_held_across_a_restart_keeps_its_alarm_until_the_switch_reads_ok(sim_rig):

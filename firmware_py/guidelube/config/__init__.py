@@ -107,21 +107,26 @@ class Config(Section):
                 )
         return self
 
+    def pump_watchdog_s(self) -> float | None:
+        """The communication watchdog timeout of the pump relay's module (None: no such
+        signal or device in [io]): the longest the relay stays ON after the box's last feed."""
+        pump = self.io.signals.get(self.controller.signals.pump_relay)
+        dev = self.io.devices.get(pump.device) if pump is not None else None
+        return dev.watchdog_timeout_s if dev is not None else None
+
     @model_validator(mode="after")
     def _module_watchdog_within_max_on(self) -> Config:
         # the module's watchdog is the last line when the box dies with the pump ON: a time
         # longer than max_on_s would let the pump run past the limit the relay guard keeps
-        pump = self.io.signals.get(self.controller.signals.pump_relay)
-        if pump is None:
-            return self
-        dev = self.io.devices.get(pump.device)
-        if dev is not None and dev.watchdog_timeout_s > self.pump.max_on_s:
+        timeout = self.pump_watchdog_s()
+        if timeout is not None and timeout > self.pump.max_on_s:
+            pump = self.io.signals[self.controller.signals.pump_relay]
             raise PydanticCustomError(
                 "watchdog_limit",
                 "[io.devices.{device}] watchdog_timeout_s = {timeout}: must be <= [pump] "
                 "max_on_s ({max_on} s): a box that dies with the pump ON would leave it ON "
                 "longer than it may run",
-                {"device": pump.device, "timeout": f"{dev.watchdog_timeout_s:g}",
+                {"device": pump.device, "timeout": f"{timeout:g}",
                  "max_on": f"{self.pump.max_on_s:g}"},
             )
         return self

@@ -106,11 +106,8 @@ class Controller(SafetyChecks, SupervisorHost, Reporting):
         stored_mode = store.meta("mode")
         self.mode: str = (mode or (stored_mode if stored_mode in MODE_NAMES else None)
                           or config.controller.mode)
-        pump_sig = config.io.signals.get(sig.pump_relay)
-        pump_dev = config.io.devices.get(pump_sig.device) if pump_sig is not None else None
         self.pump = PumpDriver(io, sig.pump_relay, clock, max_on_s=pump.max_on_s,
-                               min_off_s=pump.min_off_s,
-                               max_unseen_s=pump_dev.watchdog_timeout_s if pump_dev else None)
+                               min_off_s=pump.min_off_s, max_unseen_s=config.pump_watchdog_s())
         self.relay = self.pump.relay
         self.alarm_output = AlarmOutput(io, sig.alarm_output, sig.pump_relay)
         # the supervision rules: each owns its alarm codes, latching, persisted state and

@@ -108,9 +108,7 @@ class CyclePersistence:
         if (isinstance(no, bool) or not isinstance(no, int) or isinstance(v, bool)
                 or not isinstance(v, int | float) or not v >= 0):
             return None
-        sig = self.cfg.io.signals.get(self.cfg.controller.signals.pump_relay)
-        dev = self.cfg.io.devices.get(sig.device) if sig is not None else None
-        cap = self.cfg.pump.max_on_s + (dev.watchdog_timeout_s if dev is not None else 0.0)
+        cap = self.cfg.pump.max_on_s + (self.cfg.pump_watchdog_s() or 0.0)
         return no, min(float(v), cap)
 
     def _elapsed_since_save(self, data: Mapping[str, Any], mono: float) -> float | None:

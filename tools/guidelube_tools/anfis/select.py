@@ -584,26 +584,26 @@ def select(
     interrupted = False
     k = 0
     raced: list[Candidate] = []
-    gated = False
+    probed = False
+    gated: list[Candidate] = []
+    gate_ratio: float | None = None
     for group in groups.values():
-        if gate and optimiser == "lm" and not gated and not group[0].is_baseline:
-            gated = True  # the baselines are scored: probe once, before the first fuzzy group
+        if gate and optimiser == "lm" and not probed and not group[0].is_baseline:
+            probed = True  # the baselines are scored: probe once, before the first fuzzy group
             verdict = _gate(candidates, scores, x, y, random, grouped, extrapolation, epochs,
                             seed, should_stop)
             if verdict is None:
                 interrupted = True
                 break
-            if verdict[0]:
-                probes, ratio = verdict
-                fuzzy = [c for c in ordered if not c.is_baseline]
-                scores += probes
-                for _ in fuzzy:
+            if verdict[0]:  # closed: the probes' scores stand for the fuzzy set-ups
+                found, gate_ratio = verdict
+                gated = [c for c in ordered if not c.is_baseline]
+                scores += found
+                for _ in gated:
                     if on_candidate is not None:
-                        on_candidate(k, min(probes, key=lambda s: s.rmse))
+                        on_candidate(k, min(found, key=lambda s: s.rmse))
                     k += 1
-                scores.sort(key=lambda s: (s.rmse, complexity(s.candidate)))
-                return Selection(scores=scores, interrupted=False, gated=fuzzy,
-                                 gate_ratio=ratio)
+                break
         best = min((sc.rmse for sc in scores), default=None) if race else None
         found = cross_validate(group, x, y, random, grouped, epochs, seed, optimiser,
                                should_stop, race_against=best, extrapolation=extrapolation)
@@ -621,7 +621,8 @@ def select(
             k += 1
     # ties (common for the ridges that do not bind) go to the simpler model
     scores.sort(key=lambda s: (s.rmse, complexity(s.candidate)))
-    return Selection(scores=scores, interrupted=interrupted, raced=raced)
+    return Selection(scores=scores, interrupted=interrupted, raced=raced, gated=gated,
+                     gate_ratio=gate_ratio)
 
 
 def _gate(candidates: list[Candidate], scores: list[CvScore], x: FloatArray, y: FloatArray,
