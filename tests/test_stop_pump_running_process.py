@@ -49,3 +49,26 @@ def test_a_stop_after_a_phase_whose_pressure_fell_exits_0(tmp_path):
     rc, err, _ = _stopped_18_s_into_a_phase(tmp_path)
     assert rc == 0, err[-3000:]
     assert "pump may still be running" not in err
+
+
+def test_the_pump_may_run_when_the_switch_stays_closed_past_the_detect_time_after_the_off():
+    """In-process: a switch still closed within `stuck_detect_s` of the OFF is the pressure
+    falling (a clean stop); closed past it, or relay_stuck latched without the pump seen
+    stopped (relay OFF, switch read open: what alarm-ack wants), the pump may still run."""
+    from guidelube.controller.supervisors import StuckRelaySupervisor
+
+    rule = StuckRelaySupervisor(3.0, signal="pressure_switch")
+    rule.poll(_poll(100.0, None, 1.0), _Host())  # pumping
+    assert rule.pump_may_run() is None
+    rule.poll(_poll(101.0, 100.5, 1.0), _Host())  # OFF 0.5 s ago, pressure still there
+    assert rule.pump_may_run() is None
+    rule.poll(_poll(104.0, 100.5, 0.0), _Host())  # it fell
+    assert rule.pump_may_run() is None
+    rule.poll(_poll(105.5, 100.5, 1.0), _Host())  # closed again 5 s after the OFF
+    assert "closed 5 s after the relay read back OFF" in rule.pump_may_run()
+    rule.stuck = True  # latched: the switch closed says the pump runs
+    assert rule.pump_may_run() == "relay_stuck active, the pressure switch closed"
+    rule.poll(_poll(106.0, 100.5, None), _Host())  # the switch unread: not known to rest
+    assert rule.pump_may_run() == "relay_stuck active, the pressure switch unread"
+    rule.poll(_poll(107.0, 100.5, 0.0), _Host())  # read open, relay OFF: stopped
+    assert rule.stuck and rule.pump_may_run() is None
