@@ -51,6 +51,19 @@ def test_a_stop_after_a_phase_whose_pressure_fell_exits_0(tmp_path):
     assert "pump may still be running" not in err
 
 
+
+class _Host:
+    def __getattr__(self, name):
+        return lambda *a, **k: True
+
+
+def _poll(mono, off_since, switch):
+    from guidelube.controller.supervisors import Poll
+
+    return Poll(now=mono, mono=mono, values={"pressure_switch": switch}, problems={},
+                pumping=off_since is None, relay_off_since=off_since)
+
+
 def test_the_pump_may_run_when_the_switch_stays_closed_past_the_detect_time_after_the_off():
     """In-process: a switch still closed within `stuck_detect_s` of the OFF is the pressure
     falling (a clean stop); closed past it, or relay_stuck latched without the pump seen
