@@ -643,3 +643,13 @@ def test_a_pump_without_pressure_is_cut_at_pressure_alarm_s_even_with_a_slower_p
             store.close()
     finally:
         r.close()
+
+
+@pytest.mark.parametrize("code", ["records_lost", "cycle_record_repaired", "state_reset"])
+def test_alarm_ack_clears_an_alarm_that_reports_a_past_event(rig, code):
+    # a third cold attack: records_lost, latched across restarts, stayed active after
+    # alarm-ack (no rule judges a past event), the alarm output lit for good
+    r = rig()
+    r.store.raise_alarm(code, "a past event", r.clock.time())
+    assert r.ctl.handle_command("alarm-ack", {})["ok"]
+    assert code not in r.store.active_codes()

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from guidelube.config.controller import MODE_NAMES
+from guidelube.controller.safety import ACK_CLEARS
 from guidelube.core.cycle import Phase
 from guidelube.errors import GuidelubeError, InputError
 
@@ -84,6 +85,8 @@ def alarm_ack(ctl: Controller, args: dict[str, Any]) -> dict[str, Any]:
     now = ctl.clock.time()
     acked = [a["code"] for a in ctl.store.active_alarms()
              if code in (None, a["code"]) and ctl.store.ack_alarm(a["code"], now)]
+    for done in set(acked) & ACK_CLEARS:  # a past event, read and acknowledged
+        ctl.store.clear_alarm(done, now)
     for rule in ctl.supervisors.rules:
         rule.acknowledged(code, ctl)
     return {"ok": True, "acked": acked}

@@ -30,6 +30,9 @@ RESTORED_LATCHING = frozenset({
     "pressure_not_reached", "pressure_before_start", "relay_stuck", "max_on_cut",
     "cycle_record_repaired", "state_reset", "records_lost",
 })
+# the latching alarms that report a past event, which no rule judges again: `alarm-ack`
+# clears them (acknowledged and kept active, they lit the alarm output for good)
+ACK_CLEARS = frozenset({"cycle_record_repaired", "state_reset", "records_lost"})
 
 # alarms judged at each cycle's decision (raised or cleared there), not at every poll:
 # a restored one waits for the next decision
